@@ -41,6 +41,7 @@ __all__ = [
     "Bar", "Marker", "MarkingStandard", "standard_marker", "stripes_for_width",
     "MarkKind", "PaintedMark", "IlsGeometry", "Runway", "RunwayValueError",
     "load_marker", "marker_to_toml", "load_runway", "runway_to_toml", "designation_for_heading",
+    "site_runway", "SITE_RUNWAY_NAME",
     "VANISHING_DIRECTION_inR", "STRIPES_BY_WIDTH", "MIN_BARS", "MAX_BARS",
 ]
 
@@ -1080,6 +1081,28 @@ def _runway_marker(source: str, spec: RunwayFile, base_dir: Path) -> Marker:
         raise ConfigError(
             exc.source, exc.key, f"{exc.reason} (marker of {source}, runway.marker)"
         ) from None
+
+
+SITE_RUNWAY_NAME = "site"
+
+
+def site_runway(lat_deg: float, lon_deg: float, height_m: float, heading_deg: float = 0.0) -> Runway:
+    """A stand-in runway that only anchors the local frames N and R at a geodetic point.
+
+    For logs and live links that name no runway (a multirotor flight, a test drive): the origin
+    is the given WGS84 point (``height_m`` above the ellipsoid), R is rotated ``heading_deg`` from
+    north, there is no ILS, and the marker is the ICAO standard one of a 30 m runway (nothing
+    will ever see it). The name is :data:`SITE_RUNWAY_NAME` so consumers can tell it apart.
+
+    Raises:
+        RunwayValueError: a non-finite or out-of-range coordinate.
+    """
+    heading = float(heading_deg) % 360.0
+    return Runway(
+        name=SITE_RUNWAY_NAME, threshold_lat_deg=float(lat_deg), threshold_lon_deg=float(lon_deg),
+        elevation_m=float(height_m), geoid_undulation_m=0.0, heading_deg=heading,
+        length_m=1000.0, width_m=30.0, marker=standard_marker(30.0), marker_setback_m=0.0,
+    )
 
 
 def load_runway(name_or_path: str | Path) -> Runway:

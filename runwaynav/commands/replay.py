@@ -42,39 +42,6 @@ def register(sub) -> None:
     r.set_defaults(func=run)
 
 
-def _rig(metadata: dict[str, str]):
-    """(runway, cameras, note) from the log metadata: the scenario if it can be loaded, else
-    the runway and built-in cameras by name."""
-    from datasets.camera import load_camera
-    from datasets.errors import ConfigError, RunwaynavError
-    from datasets.runway import load_runway
-    from datasets.scenario import load_scenario
-
-    source = metadata.get("scenario_source", "")
-    name = metadata.get("scenario", "")
-    for ref in (source.removeprefix("built-in scenario '").removesuffix("'"), name):
-        if not ref:
-            continue
-        try:
-            sc = load_scenario(ref)
-        except RunwaynavError:
-            continue
-        if sc.runway.name == metadata.get("runway", sc.runway.name):
-            return sc.runway, {c.camera.name: c.camera for c in sc.cameras}, f"scenario {ref!r}"
-    runway_name = metadata.get("runway")
-    if not runway_name:
-        raise ConfigError("log metadata", "runway", "the log names no runway")
-    runway = load_runway(runway_name)
-    cams = {}
-    for key, model in metadata.items():
-        if key.startswith("camera_"):
-            try:
-                cams[key[len("camera_"):]] = load_camera(model)
-            except RunwaynavError:
-                pass
-    return runway, cams, "runway and built-in camera models (extrinsics may differ)"
-
-
 def _make_filter(args, options, runway, metadata, cameras):
     from datasets.errors import RunwaynavError
 
@@ -100,6 +67,7 @@ def run(args: argparse.Namespace) -> int:
     from fusion.options import FusionOptions, VisionCoupling, load_fusion_options
     from fusion.outputs import AidStatus, FilterEvent, SmoothedState, StateEstimate, json_schema
     from runwaynav.commands import progress_bar
+    from runwaynav.rig import rig_for_log
 
     options = load_fusion_options(args.config) if args.config else FusionOptions()
     if args.vision_coupling:
@@ -116,7 +84,8 @@ def run(args: argparse.Namespace) -> int:
         metadata = dict(getattr(reader, "metadata", {}) or {})
     if not any(isinstance(r, ImuSample) for r in records):
         raise RunwaynavError(f"{args.log}: the log holds no IMU samples; nothing to replay")
-    runway, cameras, rig_note = _rig(metadata)
+    rig = rig_for_log(metadata, records)
+    runway, cameras, rig_note = rig.runway, rig.cameras, rig.note
     filt = _make_filter(args, options, runway, metadata, cameras)
     truth = {r.t_ns: r for r in records if isinstance(r, Truth)}
     inputs = [r for r in records if not isinstance(r, Truth)]
