@@ -1,11 +1,13 @@
 """How long the threshold-marker detector takes per frame, on one core.
 
-Figures: median and 90th-percentile wall time of ``MarkerDetector.detect`` on rendered
+Figures: median and 90th-percentile CPU time (``time.process_time``, all threads of the process;
+OpenCV is limited to one thread) of ``MarkerDetector.detect`` on rendered
 ``septfonds`` approach frames (default render degradations, JPEG round trip) at 100-600 m for the
 2048 x 1536 ``sztaki-narrow`` camera and for a 1280 x 1024 camera of the same field of view,
 per-stage medians, and the ratio against a baseline run in the same process: one full-frame
-3 x 3 ``cv2.Sobel`` pass (CV_16S) on the same image (OpenCV limited to one thread). Targets of
-issue 4: median <= 16 ms at 2048 x 1536 and <= 8 ms at 1280 x 1024.
+3 x 3 ``cv2.Sobel`` pass (CV_16S) on the same image, timed the same way. CPU time and the ratio
+are what to compare between runs: on a shared machine wall time also counts the other jobs.
+Targets of issue 4: median <= 16 ms at 2048 x 1536 and <= 8 ms at 1280 x 1024.
 """
 from __future__ import annotations
 
@@ -18,11 +20,11 @@ from datasets.camera import Camera, CameraIntrinsics, load_camera
 from datasets.render.renderer import Renderer, camera_pose_on_approach
 from datasets.runway import load_runway
 from vision import MarkerDetector
-from vision.chains import chain_segments
-from vision.edges import EdgeKind, detect_edges
+from vision.chains import chain_segments_many
+from vision.edges import EdgeKind, column_scan, row_scan
 from vision.image import to_gray_u8
 from vision.matching import match_marker
-from vision.quads import find_quads
+from vision.quads import clamp_region, find_quads, side_pairs
 
 DISTANCES_M = (100.0, 200.0, 300.0, 400.0, 500.0, 600.0)
 REPEATS = 5
@@ -46,27 +48,36 @@ def _frames(camera: Camera, runway) -> list[np.ndarray]:
 
 
 def _time(fn, repeats: int = REPEATS) -> float:
-    best = []
+    """Median CPU time of ``fn()``, ms."""
+    runs = []
     for _ in range(repeats):
-        t = time.perf_counter()
+        t = time.process_time()
         fn()
-        best.append(time.perf_counter() - t)
-    return float(np.median(best)) * 1e3
+        runs.append(time.process_time() - t)
+    return float(np.median(runs)) * 1e3
 
 
 def _stages(detector: MarkerDetector, image: np.ndarray) -> dict[str, float]:
+    """CPU time of stages 0-4 as the detector runs them (``MarkerDetector.candidates``)."""
     o = detector.options
     gray = to_gray_u8(image)
-    t = {}
-    t["gray"] = _time(lambda: to_gray_u8(image))
-    pts = detect_edges(gray, o.edges)
-    t["1 edges"] = _time(lambda: detect_edges(gray, o.edges))
-    segs = {k: chain_segments(v, o.chains) for k, v in pts.items()}
-    t["2 chains"] = _time(lambda: {k: chain_segments(v, o.chains) for k, v in pts.items()})
-    args = (segs[EdgeKind.LEFT], segs[EdgeKind.RIGHT], segs[EdgeKind.TOP], segs[EdgeKind.BOTTOM],
-            o.quads)
-    quads = find_quads(*args)
-    t["3 quads"] = _time(lambda: find_quads(*args))
+    t = {"gray": _time(lambda: to_gray_u8(image))}
+    rows = row_scan(gray, o.edges)
+    t["1 row scan"] = _time(lambda: row_scan(gray, o.edges))
+    lr = [rows[EdgeKind.LEFT], rows[EdgeKind.RIGHT]]
+    left, right = chain_segments_many(lr, o.chains)
+    t["2 L/R chains"] = _time(lambda: chain_segments_many(lr, o.chains))
+    pairs = side_pairs(left, right, o.quads)
+    region = clamp_region(left, right, *pairs, gray.shape, o.quads)
+    t["3 pairs+region"] = _time(lambda: clamp_region(left, right, *side_pairs(left, right, o.quads),
+                                                     gray.shape, o.quads))
+    cols = column_scan(gray, o.edges, region)
+    t["1 column scan"] = _time(lambda: column_scan(gray, o.edges, region))
+    tb = [cols[EdgeKind.TOP], cols[EdgeKind.BOTTOM]]
+    top, bottom = chain_segments_many(tb, o.chains)
+    t["2 T/B chains"] = _time(lambda: chain_segments_many(tb, o.chains))
+    quads = find_quads(left, right, top, bottom, o.quads, pairs)
+    t["3 quads"] = _time(lambda: find_quads(left, right, top, bottom, o.quads, pairs))
     t["4 match"] = _time(lambda: match_marker(quads, detector._x_centre_m, detector._width_m,
                                               o.match))
     return t
@@ -81,11 +92,13 @@ def main() -> None:
         detector = MarkerDetector(camera, runway.marker)
         per_frame = []
         detected = 0
+        gray = cv2.cvtColor(frames[0], cv2.COLOR_BGR2GRAY)
+        sobel = []
         for img in frames:
             detected += detector.detect(img).detected
             per_frame.append(_time(lambda: detector.detect(img)))
-        gray = cv2.cvtColor(frames[0], cv2.COLOR_BGR2GRAY)
-        sobel_ms = _time(lambda: cv2.Sobel(gray, cv2.CV_16S, 1, 0, ksize=3), 20)
+            sobel.append(_time(lambda: cv2.Sobel(gray, cv2.CV_16S, 1, 0, ksize=3), 20))
+        sobel_ms = float(np.median(sobel))  # interleaved with the frames: same machine load
         med = float(np.median(per_frame))
         stages: dict[str, list[float]] = {}
         for img in frames:
@@ -93,11 +106,11 @@ def main() -> None:
                 stages.setdefault(k, []).append(v)
         c = camera.intrinsics
         print(f"vision detect {c.width_px} x {c.height_px}: median {med:.1f} ms, "
-              f"p90 {np.percentile(per_frame, 90):.1f} ms over {len(frames)} frames "
+              f"p90 {np.percentile(per_frame, 90):.1f} ms CPU over {len(frames)} frames "
               f"({', '.join(f'{int(d)} m {t:.0f}' for d, t in zip(DISTANCES_M, per_frame))} ms); "
               f"detected {detected}/{len(frames)}; target {target_ms:.0f} ms")
         print("  stages (median ms): " + ", ".join(f"{k} {np.median(v):.1f}"
                                                    for k, v in stages.items())
               + f", 5-6 refine+pose {med - sum(np.median(v) for v in stages.values()):.1f}")
-        print(f"  baseline: one full-frame cv2.Sobel 3x3 {sobel_ms:.2f} ms; "
-              f"detect / Sobel = {med / sobel_ms:.0f}x")
+        print(f"  baseline: one full-frame cv2.Sobel 3x3 {sobel_ms:.3f} ms CPU; "
+              f"detect / Sobel = {med / sobel_ms:.0f}x (target {target_ms / sobel_ms:.0f}x)")

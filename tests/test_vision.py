@@ -314,3 +314,34 @@ def test_ippe_gives_the_true_pose_among_its_two():
     assert len(sols) == 2
     err = [np.linalg.norm(p_ - p) + np.linalg.norm(so3_log(R_.T @ R)) for R_, p_ in sols]
     assert min(err) < 1e-3
+
+
+def test_narrow_bar_floor_is_along_the_near_edge_and_shrinks_with_the_bar_width():
+    from vision.detector import _narrow_bar_floor
+
+    corners = np.full((3, 4, 2), np.nan)
+    corners[0] = [[0, 0], [2.5, 0], [2.5, -1], [0, -1]]  # near edge along +u, 2.5 px
+    corners[1] = [[0, 0], [30, 40], [30, 39], [0, -1]]  # 50 px along (0.6, 0.8)
+    cov = _narrow_bar_floor(corners, 0.45)
+    assert cov.shape == (3, 4, 2, 2)
+    assert np.allclose(cov[0], np.diag([(0.45 / 2.5) ** 2, 0.0]))
+    u = np.array([0.6, 0.8])
+    assert np.allclose(cov[1], (0.45 / 50.0) ** 2 * np.outer(u, u))
+    assert np.all(cov[2] == 0.0)  # bar not found: nothing added
+
+
+def test_narrow_bar_floor_widens_the_covariance_not_the_estimate():
+    from vision import DetectorOptions
+
+    R, p = approach_pose(500.0, lateral_m=3.0)
+    img, _, _ = render_marker_image(NARROW, MARKER, R, p, pixel_noise=1.0)
+    with_floor = MarkerDetector(NARROW, MARKER).detect(img)
+    without = MarkerDetector(NARROW, MARKER, DetectorOptions(cov_narrow_bar_px=0.0)).detect(img)
+    assert with_floor.detected and without.detected
+    assert np.array_equal(with_floor.p_CinR_m, without.p_CinR_m)
+    assert np.array_equal(with_floor.corners_px, without.corners_px)
+    # P_with - P_without is positive semi-definite and not zero
+    ev = np.linalg.eigvalsh(with_floor.cov_pose - without.cov_pose)
+    assert ev.min() > -1e-12 * np.abs(ev).max() and ev.max() > 0
+    with pytest.raises(ValueError):
+        DetectorOptions(cov_narrow_bar_px=-1.0)

@@ -16,12 +16,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import connected_components
 
 from vision.edges import EdgeKind, EdgePoints
 
-__all__ = ["ChainOptions", "Segments", "chain_segments"]
+__all__ = ["ChainOptions", "Segments", "chain_segments", "chain_segments_many"]
 
 
 @dataclass(frozen=True)
@@ -106,7 +107,12 @@ def _fit(lab: np.ndarray, t: np.ndarray, x: np.ndarray, w: np.ndarray, n_lab: in
 
 def _main_branch(lab: np.ndarray, t: np.ndarray, x: np.ndarray, n_lab: int,
                  options: ChainOptions) -> np.ndarray:
-    """Weights (n,): 1 on the dominant straight branch of each branching chain, 0 off it."""
+    """Weights (n,): 1 on the dominant straight branch of each branching chain, 0 off it.
+
+    All branching chains at once: per chain the ``branch_samples`` evenly spaced points (in
+    scan order), every pair of them as a line hypothesis, the points of the chain within
+    ``prune_px`` of each line counted, the first hypothesis with the most inliers kept.
+    """
     w = np.ones_like(t)
     # a chain branches when one of its scan lines holds two points
     key = lab.astype(np.int64) * 1_000_003 + np.rint(t).astype(np.int64)
@@ -118,54 +124,125 @@ def _main_branch(lab: np.ndarray, t: np.ndarray, x: np.ndarray, n_lab: int,
     # left to the least-squares pruning, and rarely survive it as segments)
     thin = size[branching] <= options.branch_max_per_line * n_lines[branching]
     branching = branching[(size[branching] >= options.branch_min_points) & thin]
+    branching = branching[size[branching] >= 4]
     if branching.size == 0:
         return w
-    pairs = {}
-    order = np.argsort(lab, kind="stable")
+    order = np.argsort(lab, kind="stable")  # points of each chain together, in scan order
     starts = np.searchsorted(lab[order], branching)
-    ends = np.searchsorted(lab[order], branching, side="right")
-    for s0, s1 in zip(starts, ends):
-        idx = order[s0:s1]
-        if idx.size < 4:
-            continue
-        pts = np.column_stack([t[idx], x[idx]])
-        k = np.unique(np.linspace(0, idx.size - 1, min(options.branch_samples, idx.size)
-                                  ).round().astype(int))
-        if len(k) not in pairs:
-            pairs[len(k)] = np.triu_indices(len(k), 1)
-        a, b = pairs[len(k)]
-        p0, p1 = pts[k[a]], pts[k[b]]
-        d = p1 - p0
-        nrm = np.linalg.norm(d, axis=1)
-        good = nrm > 0
-        if not good.any():
-            continue
-        n = np.column_stack([-d[good, 1], d[good, 0]]) / nrm[good, None]
-        dist = np.abs(np.einsum("hpd,hd->hp", pts[None] - p0[good, None], n))
-        inl = dist <= options.prune_px
-        best = int(np.argmax(inl.sum(axis=1)))
-        w[idx] = inl[best].astype(np.float64)
+    n_c = size[branching]
+    # sample points: round(linspace(0, n - 1, k)); distinct when n >= k (else all points)
+    k = int(options.branch_samples)
+    ks = np.minimum(k, n_c)
+    frac = np.arange(k) / np.maximum(ks - 1, 1)[:, None]  # (C, k)
+    samp = np.rint(frac * (n_c - 1)[:, None]).astype(np.int64)
+    samp[:, -1] = n_c - 1
+    valid_s = np.arange(k)[None, :] < ks[:, None]
+    samp = np.where(valid_s, np.minimum(samp, (n_c - 1)[:, None]), 0)
+    ia, ib = np.triu_indices(k, 1)
+    P0i = order[starts[:, None] + samp[:, ia]]  # (C, pairs) point indices
+    P1i = order[starts[:, None] + samp[:, ib]]
+    dt = t[P1i] - t[P0i]
+    dx = x[P1i] - x[P0i]
+    nrm = np.hypot(dt, dx)
+    usable = (nrm > 0) & valid_s[:, ia] & valid_s[:, ib]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        nt, nx = -dx / nrm, dt / nrm
+    # every point of a branching chain against every hypothesis of its chain (grouped by chain)
+    cm = np.repeat(np.arange(branching.size), n_c)
+    group = np.concatenate([[0], np.cumsum(n_c)[:-1]])
+    members = order[np.repeat(starts - group, n_c) + np.arange(cm.size)]
+    dist = np.abs((t[members, None] - t[P0i[cm]]) * nt[cm]
+                  + (x[members, None] - x[P0i[cm]]) * nx[cm])
+    inl = (dist <= options.prune_px) & usable[cm]
+    votes = np.add.reduceat(inl.astype(np.int64), group, axis=0)  # (C, pairs)
+    votes = np.where(usable, votes, -1)
+    best = np.argmax(votes, axis=1)
+    sel = usable.any(axis=1)[cm]
+    w[members[sel]] = inl[sel, best[cm[sel]]].astype(np.float64)
     return w
+
+
+def _components(line: np.ndarray, pos: np.ndarray, length: int, link_px: int
+                ) -> tuple[int, np.ndarray]:
+    """Chain labels of points ``(line, pos)``: connected components of "on the same or an
+    adjacent scan line and at most ``link_px`` apart along it" (labels 1..n in the order of each
+    chain's first point in scan order; 0 is unused). Equal to ``cv2.connectedComponents``
+    (8-connectivity) of the scan mask with every point widened to ``link_px`` pixels along its
+    line, computed on the points instead of the full scan grid."""
+    n = line.size
+    stride = np.int64(length + 2 * link_px + 2)
+    key = line.astype(np.int64) * stride + pos.astype(np.int64)
+    order = np.argsort(key, kind="stable")
+    ks = key[order]
+    # same line: the next point, if at most link_px further; next line: every point with pos
+    # within +-link_px (a CSR adjacency, built directly in node order)
+    same = np.zeros(n, np.int64)
+    same[:-1] = (ks[1:] - ks[:-1]) <= link_px
+    lo = np.searchsorted(ks, ks + stride - link_px, side="left")
+    hi = np.searchsorted(ks, ks + stride + link_px, side="right")
+    cnt = hi - lo
+    deg = same + cnt
+    indptr = np.zeros(n + 1, np.int64)
+    np.cumsum(deg, out=indptr[1:])
+    total = int(indptr[-1])
+    indices = np.empty(total, np.int64)
+    has = np.nonzero(same)[0]
+    indices[indptr[has]] = has + 1
+    j = np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt, cnt)  # rank in its range
+    indices[np.repeat(indptr[:-1] + same, cnt) + j] = np.repeat(lo, cnt) + j
+    graph = csr_matrix((np.ones(total), indices, indptr), shape=(n, n))
+    n_comp, lab_sorted = connected_components(graph, directed=False)
+    # number the components by their first point in scan order (scipy's labels already are,
+    # as it labels from the lowest unlabelled node; checked, not assumed)
+    run = np.maximum.accumulate(lab_sorted)
+    if lab_sorted[0] != 0 or np.any(np.diff(run) > 1):
+        _, first = np.unique(lab_sorted, return_index=True)
+        rank = np.empty(n_comp, np.int64)
+        rank[np.argsort(first)] = np.arange(n_comp)
+        lab_sorted = rank[lab_sorted]
+    lab = np.empty(n, np.int64)
+    lab[order] = lab_sorted + 1
+    return n_comp + 1, lab
 
 
 def chain_segments(points: EdgePoints, options: ChainOptions = ChainOptions()) -> Segments:
     """Stage 2: chains of ``points`` pruned to straight segments."""
+    return chain_segments_many([points], options)[0]
+
+
+def chain_segments_many(points: list[EdgePoints], options: ChainOptions = ChainOptions()
+                        ) -> list[Segments]:
+    """Stage 2 for several edge kinds in one vectorised pass (each kind's chains on their own:
+    the kinds' scan lines are kept apart, so no chain mixes two kinds); the same result as
+    :func:`chain_segments` on each."""
     empty = np.zeros((0, 2))
-    if len(points) == 0:
-        return Segments(points.kind, empty, empty, np.zeros(0, int), np.zeros(0), np.zeros(0))
-    n_lines, length = points.scan_shape
-    mask = np.zeros((n_lines, length), np.uint8)
-    mask[points.line, points.pos] = 1
-    if options.link_px > 1:
-        # Widening each point to link_px pixels along its line makes the 8-neighbourhood link
-        # points up to link_px apart on adjacent lines (and on the same line).
-        mask = cv2.dilate(mask, np.ones((1, int(options.link_px)), np.uint8))
-    n_lab, labels = cv2.connectedComponents(mask, connectivity=8, ltype=cv2.CV_32S)
-    lab = labels[points.line, points.pos]
+    out: list[Segments | None] = [None] * len(points)
+    live = []
+    for i, pt in enumerate(points):
+        if len(pt) == 0:
+            out[i] = Segments(pt.kind, empty, empty, np.zeros(0, int), np.zeros(0), np.zeros(0))
+        else:
+            live.append(i)
+    if not live:
+        return out
+    length = max(points[i].scan_shape[1] for i in live)
+    offs, o = [], 0
+    for i in live:
+        offs.append(o)
+        o += points[i].scan_shape[0] + 2  # a gap line: no links across kinds
+    line = np.concatenate([points[i].line.astype(np.int64) + off for i, off in zip(live, offs)])
+    pos = np.concatenate([points[i].pos for i in live])
+    t_all = np.concatenate([points[i].line_coord_px() for i in live])
+    x_all = np.concatenate([points[i].pos_sub_px for i in live])
+    s_all = np.concatenate([points[i].strength for i in live])
+    which = np.concatenate([np.full(len(points[i]), j) for j, i in enumerate(live)])
+    n_lab, lab = _components(line, pos, length, int(options.link_px))
+    kind_of = np.zeros(n_lab, np.int64)
+    kind_of[lab] = which
     counts = np.bincount(lab, minlength=n_lab)
     keep = counts[lab] >= options.min_points
-    lab, t = lab[keep], points.line_coord_px()[keep]
-    x, s = points.pos_sub_px[keep], points.strength[keep]
+    lab, t = lab[keep], t_all[keep]
+    x, s = x_all[keep], s_all[keep]
     w = _main_branch(lab, t, x, n_lab, options)
     for _ in range(int(options.prune_iterations)):
         a, b, _n = _fit(lab, t, x, w, n_lab)
@@ -179,16 +256,24 @@ def chain_segments(points: EdgePoints, options: ChainOptions = ChainOptions()) -
     ids = ids[ids > 0]
     t_lo = np.full(n_lab, np.inf)
     t_hi = np.full(n_lab, -np.inf)
-    np.minimum.at(t_lo, lab, t)
-    np.maximum.at(t_hi, lab, t)
+    if lab.size:
+        by = np.argsort(lab, kind="stable")
+        ls = lab[by]
+        heads = np.nonzero(np.concatenate([[True], ls[1:] != ls[:-1]]))[0]
+        t_lo[ls[heads]] = np.minimum.reduceat(t[by], heads)
+        t_hi[ls[heads]] = np.maximum.reduceat(t[by], heads)
     ids = ids[t_hi[ids] > t_lo[ids]]  # must span two scan lines at least
     c = cnt[ids].astype(np.float64)
     strength = np.bincount(lab, s, n_lab)[ids] / c
     rms = np.sqrt(np.bincount(lab, res * res, n_lab)[ids] / c)
     t0, t1 = t_lo[ids], t_hi[ids]
     x0, x1 = a[ids] * t0 + b[ids], a[ids] * t1 + b[ids]
-    if points.kind.vertical:
-        p0, p1 = np.column_stack([x0, t0]), np.column_stack([x1, t1])
-    else:
-        p0, p1 = np.column_stack([t0, x0]), np.column_stack([t1, x1])
-    return Segments(points.kind, p0, p1, cnt[ids], strength, rms)
+    for j, i in enumerate(live):
+        sel = kind_of[ids] == j
+        kind = points[i].kind
+        if kind.vertical:
+            p0, p1 = np.column_stack([x0[sel], t0[sel]]), np.column_stack([x1[sel], t1[sel]])
+        else:
+            p0, p1 = np.column_stack([t0[sel], x0[sel]]), np.column_stack([t1[sel], x1[sel]])
+        out[i] = Segments(kind, p0, p1, cnt[ids][sel], strength[sel], rms[sel])
+    return out

@@ -3,8 +3,10 @@
 ``MarkerDetector(camera, marker, options).detect(image) -> Detection`` runs
 
 0. :func:`vision.image.to_gray_u8` (validation, grayscale),
-1. :func:`vision.edges.detect_edges` (Sobel on every 2nd row and on the transposed image),
-2. :func:`vision.chains.chain_segments` (edge chains pruned to segments),
+1. :func:`vision.edges.row_scan` (Sobel on every 2nd row) and
+   :func:`vision.edges.column_scan` (the same on the transposed image, where a clamp can be
+   closed: :func:`vision.quads.clamp_region` of the left / right segment pairs),
+2. :func:`vision.chains.chain_segments_many` (edge chains pruned to segments),
 3. :func:`vision.quads.find_quads` (clamps to LRBT / LRT / LRB quadrangles),
 4. :func:`vision.matching.match_marker` (representation matching, rejection threshold),
 5. :func:`vision.refine.refine_corners` (top view with undistortion, refined corners), which also
@@ -29,14 +31,14 @@ from datasets.camera import Camera
 from datasets.frames import quat_wxyz_from_R
 from datasets.records import VisionFix
 from datasets.runway import Marker
-from vision.chains import ChainOptions, chain_segments
-from vision.edges import EdgeKind, EdgeOptions, detect_edges
+from vision.chains import ChainOptions, chain_segments_many
+from vision.edges import EdgeKind, EdgeOptions, column_scan, row_scan
 from vision.image import ImageError, to_gray_u8
 from vision.matching import Match, MatchOptions, match_marker
 from vision.pose import (PoseError, PoseFit, consistent_pose_covariance, homography_from_points,
                          ippe_poses, key_features,
                          key_features_jacobian, pose_from_homography, refine_pose)
-from vision.quads import QuadOptions, Quads, find_quads
+from vision.quads import QuadOptions, Quads, clamp_region, find_quads, side_pairs
 from vision.refine import RefineOptions, refine_corners
 from vision.sidelines import Polarity, SideLineOptions, SideLines, detect_side_lines
 
@@ -54,11 +56,21 @@ class DetectorOptions:
         min_altitude_m: the camera must be at least this high above the runway plane (default
             0.5 m); a pose below it is a mirror solution or a false match.
         match_attempts: matches tried when the top view refutes the best one (default 3).
+        clamp_region: scan the transposed image only where a horizontal segment can clamp a
+            left / right segment pair (default True; False scans the whole image, same
+            candidates up to chains cut at the region's border, several times slower on
+            textured ground).
         cov_residual_scale, cov_height_bias_px, cov_correlation_floor: the corrections of the
             reported ``cov_pose`` (defaults 0.5, 0.04 px, 0.01; see
             :func:`vision.pose.consistent_pose_covariance` and docs/vision.md): the residual
             variance factor, the bar-height bias, the correlation bound. The key-feature
             covariance follows from the corrected ``cov_pose``.
+        cov_narrow_bar_px: model floor across the side edges of narrow bars, added to the
+            reported corner covariances (and so to ``cov_pose``) but not to the PnP weights:
+            ``(cov_narrow_bar_px / w)^2`` along the bar's near edge of ``w`` px (default 0.45:
+            0.18 px for a 2.5 px wide bar, 0.01 px for a 45 px one). The side edges of bars
+            2-3 px wide are noisier than their line fits say (yaw / lateral errors ~2x the
+            reported sigma on the wide camera beyond 600 m; docs/vision.md).
     """
 
     edges: EdgeOptions = field(default_factory=EdgeOptions)
@@ -70,9 +82,11 @@ class DetectorOptions:
     max_rms_px: float = 1.5
     min_altitude_m: float = 0.5
     match_attempts: int = 3
+    clamp_region: bool = True
     cov_residual_scale: float = 0.5
     cov_height_bias_px: float = 0.04
     cov_correlation_floor: float = 0.01
+    cov_narrow_bar_px: float = 0.45
 
     def __post_init__(self) -> None:
         for name, cls in (("edges", EdgeOptions), ("chains", ChainOptions), ("quads", QuadOptions),
@@ -86,6 +100,8 @@ class DetectorOptions:
             raise ValueError("DetectorOptions.match_attempts must be a positive integer")
         if not np.isfinite(self.min_altitude_m):
             raise ValueError("DetectorOptions.min_altitude_m must be finite")
+        if not self.cov_narrow_bar_px >= 0.0:
+            raise ValueError("DetectorOptions.cov_narrow_bar_px must be >= 0")
 
 
 def _nan(*shape: int) -> np.ndarray:
@@ -177,10 +193,7 @@ class MarkerDetector:
                 f"bad image: {gray.shape[1]} x {gray.shape[0]} px, but camera "
                 f"{self.camera.name!r} is {cam.width_px} x {cam.height_px} px", B)
         o = self.options
-        points = detect_edges(gray, o.edges)
-        segs = {k: chain_segments(v, o.chains) for k, v in points.items()}
-        quads = find_quads(segs[EdgeKind.LEFT], segs[EdgeKind.RIGHT], segs[EdgeKind.TOP],
-                           segs[EdgeKind.BOTTOM], o.quads)
+        quads = self.candidates(gray)
         # A match the top view refutes (a look-alike group of marks, e.g. further down the
         # runway) is dropped and the next-best route tried, up to o.match_attempts times.
         active = np.ones(len(quads), bool)
@@ -221,8 +234,12 @@ class MarkerDetector:
             return Detection.rejected(
                 f"no marker: implausible pose (camera at {np.round(fit.p_CinR_m, 1).tolist()} m "
                 "in R, below the runway or past the bars)", B, match.cost, len(quads))
+        # the reported corner covariances carry the narrow-bar floor (a model error common to a
+        # whole side edge, so it is not used as a PnP weight: the estimate stays the same)
+        cov_c_all = refined.cov_px2 + _narrow_bar_floor(refined.corners_px, o.cov_narrow_bar_px)
+        cov_uv_model = cov_c_all[ok].reshape(-1, 2, 2)
         cov_pose = consistent_pose_covariance(
-            self._K, fit.R_CtoR, fit.p_CinR_m, P, uv, cov_uv, o.cov_residual_scale,
+            self._K, fit.R_CtoR, fit.p_CinR_m, P, uv, cov_uv_model, o.cov_residual_scale,
             o.cov_height_bias_px, o.cov_correlation_floor)
         fit = replace(fit, cov_pose=cov_pose)
         W = self.marker.runway_width_m
@@ -230,13 +247,32 @@ class MarkerDetector:
         Jk = key_features_jacobian(self._K, fit.R_CtoR, fit.p_CinR_m, W)
         cov_key = Jk @ fit.cov_pose @ Jk.T
         corners = np.where(ok[:, None, None], refined.corners_px, np.nan)
-        cov_c = np.where(ok[:, None, None, None], refined.cov_px2, np.nan)
+        cov_c = np.where(ok[:, None, None, None], cov_c_all, np.nan)
         R_RtoC = fit.R_CtoR.T
         H = self._K @ np.column_stack([R_RtoC[:, 0], R_RtoC[:, 2], -R_RtoC @ fit.p_CinR_m])
         sides = detect_side_lines(gray, self.camera, self.marker, H / H[2, 2], o.side_lines)
         return Detection(True, "", fit.R_CtoR, fit.p_CinR_m, fit.cov_pose, uv_key,
                          0.5 * (cov_key + cov_key.T), corners, cov_c, float(match.cost),
                          fit.rms_px, len(quads), int(ok.sum()), sides)
+
+    def candidates(self, gray: np.ndarray) -> Quads:
+        """Stages 1-3 on a grayscale image: the bar candidates.
+
+        The row scan and its LEFT / RIGHT segments come first; the transposed-image scan (TOP /
+        BOTTOM) then runs only where a horizontal segment can clamp one of their pairs
+        (:func:`vision.quads.clamp_region`), unless ``options.clamp_region`` is off.
+        """
+        o = self.options
+        rows = row_scan(gray, o.edges)
+        left, right = chain_segments_many([rows[EdgeKind.LEFT], rows[EdgeKind.RIGHT]], o.chains)
+        pairs = side_pairs(left, right, o.quads)
+        if pairs[0].size == 0:
+            return Quads.empty()
+        region = (clamp_region(left, right, *pairs, gray.shape, o.quads)
+                  if o.clamp_region else None)
+        cols = column_scan(gray, o.edges, region)
+        top, bottom = chain_segments_many([cols[EdgeKind.TOP], cols[EdgeKind.BOTTOM]], o.chains)
+        return find_quads(left, right, top, bottom, o.quads, pairs)
 
     def _best_pose(self, H_RtoU: np.ndarray, P: np.ndarray, uv: np.ndarray,
                    cov_uv: np.ndarray) -> PoseFit:
@@ -251,12 +287,17 @@ class MarkerDetector:
         starts.extend(ippe_poses(self._K, P, uv))
         best: PoseFit | None = None
         error = "no initial pose"
+        fits: list[PoseFit] = []
         for R0, p0 in starts:
+            # a start next to a pose already refined converges to it: not refined again
+            if any(_near(R0, p0, f.R_CtoR, f.p_CinR_m) for f in fits):
+                continue
             try:
                 fit = refine_pose(self._K, R0, p0, P, uv, cov_uv)
             except (PoseError, np.linalg.LinAlgError) as exc:
                 error = str(exc)
                 continue
+            fits.append(fit)
             plausible = (-fit.p_CinR_m[1] >= self.options.min_altitude_m
                          and fit.p_CinR_m[2] < 0.0)
             if plausible and (best is None or fit.rms_px < best.rms_px):
@@ -327,6 +368,25 @@ class MarkerDetector:
         sides = detect_side_lines(gray, self.camera, self.marker, refined.H_RtoU,
                                   replace(self.options.side_lines, polarity=Polarity.ANY))
         return sum(int(s.found and s.rms_px < 0.5) for s in (sides.left, sides.right))
+
+
+def _narrow_bar_floor(corners_px: np.ndarray, floor_px: float) -> np.ndarray:
+    """(B, 4, 2, 2) covariance ``(floor_px / w)^2 u u^T`` for every corner of a bar whose near
+    edge is ``w`` px long in direction ``u`` (0 for a bar not found)."""
+    edge = corners_px[:, 1] - corners_px[:, 0]
+    w = np.linalg.norm(edge, axis=-1)
+    ok = np.isfinite(w) & (w > 1e-9)
+    u = np.where(ok[:, None], edge, 0.0) / np.where(ok, w, 1.0)[:, None]
+    var = np.where(ok, (floor_px / np.where(ok, w, 1.0)) ** 2, 0.0)
+    return np.broadcast_to((var[:, None, None] * u[:, :, None] * u[:, None, :])[:, None],
+                           corners_px.shape[:2] + (2, 2))
+
+
+def _near(R0: np.ndarray, p0: np.ndarray, R1: np.ndarray, p1: np.ndarray) -> bool:
+    """Whether two poses differ by less than 1 mrad and 0.1 % of the distance to the origin."""
+    c = np.clip(0.5 * (np.trace(R0.T @ R1) - 1.0), -1.0, 1.0)
+    scale = max(float(np.linalg.norm(p1)), 1.0)
+    return bool(np.arccos(c) < 1e-3 and np.linalg.norm(p0 - p1) < 1e-3 * scale)
 
 
 def detection_to_vision_fix(detection: Detection, t_ns: int, arrival_t_ns: int, camera: str,

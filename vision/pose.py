@@ -178,9 +178,10 @@ def refine_pose(K: np.ndarray, R_CtoR: np.ndarray, p_CinR_m: np.ndarray, P_inR_m
             raise PoseError("a marker point is behind the camera")
         r = uv - project_inR(K, R, p, P)
         J = pose_point_jacobian(K, R, p, P)
-        JtW = np.einsum("nai,nab->nib", J, W)
-        info = np.einsum("nib,nbj->ij", JtW, J)
-        g = np.einsum("nib,nb->i", JtW, r)
+        WJ = (W @ J).reshape(-1, 6)  # stacked W_i J_i
+        Jf = J.reshape(-1, 6)
+        info = Jf.T @ WJ
+        g = WJ.T @ r.reshape(-1)
         try:
             d = np.linalg.solve(info, g)
         except np.linalg.LinAlgError:
@@ -191,7 +192,7 @@ def refine_pose(K: np.ndarray, R_CtoR: np.ndarray, p_CinR_m: np.ndarray, P_inR_m
             break
     r = uv - project_inR(K, R, p, P)
     J = pose_point_jacobian(K, R, p, P)
-    info = np.einsum("nai,nab,nbj->ij", J, W, J)
+    info = J.reshape(-1, 6).T @ (W @ J).reshape(-1, 6)
     cond = np.linalg.cond(info)
     if not np.isfinite(cond) or cond > 1e15:
         raise PoseError("planar PnP information matrix is singular")

@@ -21,8 +21,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from vision.chains import Segments
+from vision.edges import ScanRegion
 
-__all__ = ["QuadOptions", "Quads", "find_quads", "line_intersection"]
+__all__ = ["QuadOptions", "Quads", "find_quads", "side_pairs", "clamp_region", "line_intersection"]
 
 
 @dataclass(frozen=True)
@@ -154,13 +155,18 @@ def _clamping(hor: Segments, l0, l1, r0, r1, tol: float, overhang: float) -> np.
     return ok
 
 
-def find_quads(left: Segments, right: Segments, top: Segments, bottom: Segments,
-               options: QuadOptions = QuadOptions()) -> Quads:
-    """Stage 3: bar candidates from the segments of the four kinds (distorted px)."""
-    if len(left) == 0 or len(right) == 0 or (len(top) == 0 and len(bottom) == 0):
-        return Quads.empty()
+def side_pairs(left: Segments, right: Segments, options: QuadOptions = QuadOptions()
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """The left / right segment pairs that can form a clamp: ``(li, ri)`` indices.
+
+    Each left segment is paired with its ``neighbours`` nearest right segments to its right
+    (``min_width_px .. max_width_px`` away at its mid height) that overlap it vertically by at
+    least ``min_overlap`` of the shorter one.
+    """
+    e = np.zeros(0, np.intp)
+    if len(left) == 0 or len(right) == 0:
+        return e, e
     lm = 0.5 * (left.p0_px + left.p1_px)
-    rm = 0.5 * (right.p0_px + right.p1_px)
     # x of each right segment's line at each left segment's mid height
     xr = _x_at(right.p0_px[None], right.p1_px[None], lm[:, None, 1])
     dx = xr - lm[:, None, 0]
@@ -168,7 +174,8 @@ def find_quads(left: Segments, right: Segments, top: Segments, bottom: Segments,
     rt, rb = right.p0_px[:, 1], right.p1_px[:, 1]
     overlap = np.minimum(lb[:, None], rb[None]) - np.maximum(lt[:, None], rt[None])
     shorter = np.minimum((lb - lt)[:, None], (rb - rt)[None])
-    ok = (dx >= options.min_width_px) & (dx <= options.max_width_px)
+    with np.errstate(invalid="ignore"):
+        ok = (dx >= options.min_width_px) & (dx <= options.max_width_px)
     ok &= overlap >= options.min_overlap * shorter
     dx = np.where(ok, dx, np.inf)
     k = min(int(options.neighbours), dx.shape[1])
@@ -176,7 +183,47 @@ def find_quads(left: Segments, right: Segments, top: Segments, bottom: Segments,
     li = np.repeat(np.arange(len(left)), k)
     ri = nearest.ravel()
     valid = np.isfinite(dx[li, ri])
-    li, ri = li[valid], ri[valid]
+    return li[valid], ri[valid]
+
+
+def clamp_region(left: Segments, right: Segments, li: np.ndarray, ri: np.ndarray,
+                 shape: tuple[int, int], options: QuadOptions = QuadOptions(),
+                 block_px: int = 16) -> ScanRegion:
+    """Where a horizontal segment clamping one of the pairs ``(li, ri)`` can lie: each pair's
+    bounding box grown by ``max_overhang`` of its width plus ``3 tol_px`` on every side (a
+    longer segment fails the overhang test of the clamp), rounded out to blocks of
+    ``block_px`` pixels. The detector scans the transposed image only there.
+    """
+    h, w = shape
+    nb_y, nb_x = -(-h // block_px), -(-w // block_px)
+    grid = np.zeros((nb_y + 1, nb_x + 1), np.int32)
+    if li.size:
+        pts = np.stack([left.p0_px[li], left.p1_px[li], right.p0_px[ri], right.p1_px[ri]])
+        lo, hi = pts.min(axis=0), pts.max(axis=0)  # (P, 2)
+        grow = options.max_overhang * (hi[:, 0] - lo[:, 0]) + 3.0 * options.tol_px
+        x0 = np.clip(np.floor((lo[:, 0] - grow) / block_px), 0, nb_x).astype(np.intp)
+        x1 = np.clip(np.floor((hi[:, 0] + grow) / block_px) + 1, 0, nb_x).astype(np.intp)
+        y0 = np.clip(np.floor((lo[:, 1] - grow) / block_px), 0, nb_y).astype(np.intp)
+        y1 = np.clip(np.floor((hi[:, 1] + grow) / block_px) + 1, 0, nb_y).astype(np.intp)
+        # 2-D difference array of the boxes, integrated
+        np.add.at(grid, (y0, x0), 1)
+        np.add.at(grid, (y0, x1), -1)
+        np.add.at(grid, (y1, x0), -1)
+        np.add.at(grid, (y1, x1), 1)
+        grid = np.cumsum(np.cumsum(grid, axis=0), axis=1)
+    return ScanRegion(int(block_px), grid[:nb_y, :nb_x] > 0)
+
+
+def find_quads(left: Segments, right: Segments, top: Segments, bottom: Segments,
+               options: QuadOptions = QuadOptions(),
+               pairs: tuple[np.ndarray, np.ndarray] | None = None) -> Quads:
+    """Stage 3: bar candidates from the segments of the four kinds (distorted px).
+
+    ``pairs``: the :func:`side_pairs` of ``left`` and ``right``, if already computed.
+    """
+    if len(left) == 0 or len(right) == 0 or (len(top) == 0 and len(bottom) == 0):
+        return Quads.empty()
+    li, ri = side_pairs(left, right, options) if pairs is None else pairs
     if li.size == 0:
         return Quads.empty()
     l0, l1 = left.p0_px[li], left.p1_px[li]

@@ -10,7 +10,8 @@ In the top view every bar is an axis-aligned rectangle at a known place, so the 
 repeated there at full resolution: for each of the four sides of every marker bar (also the bars
 the match missed), each top-view line crossing the side (away from the corners) is searched for
 the strongest intensity step of the side's polarity within ``search_frac`` of the bar size; the
-edge is located to sub-pixel precision as the centroid of the steps around it, computed in
+edge is located to sub-pixel precision as the centroid of the steps around it (near and far
+sides in the last round: above a floor of ``weight_floor_frac`` of the largest), computed in
 undistorted image coordinates (see :func:`_edge_points`), and a line is fitted to each side's
 points (total least squares, one 3-sigma rejection round). The refined
 corners are the intersections of adjacent sides, and their 2 x 2 covariances follow from the
@@ -63,6 +64,14 @@ class RefineOptions:
         iterations: refinement rounds (default 2).
         min_contrast: smallest inside-minus-outside mean grey level of a confirmed bar
             (default 20).
+        weight_floor_frac: the near / far edge centroid weighs each intensity step by its excess
+            over this fraction of the largest step on the line (default 0.15; 0 = all positive
+            steps).
+            Texture on the tarmac side of an edge otherwise adds small positive steps there
+            and pulls the edge outwards: bars measured ~0.05 px too tall at 400-600 m
+            (docs/vision.md); 0.15 halves that bias and lowers the spread. Applied to the
+            near and far sides in the last round only, so the rounds that place the top view
+            and confirm bars, and the side edges (yaw, lateral), are the plain centroid.
     """
 
     oversample: float = 2.0
@@ -81,6 +90,7 @@ class RefineOptions:
     corner_sigma_floor_px: float = 0.04
     iterations: int = 2
     min_contrast: float = 20.0
+    weight_floor_frac: float = 0.15
 
     def __post_init__(self) -> None:
         if not (self.oversample > 0 and 0 < self.min_px_per_m <= self.max_px_per_m):
@@ -89,6 +99,8 @@ class RefineOptions:
             raise ValueError("RefineOptions: corner_frac in [0, 0.5), search fractions > 0")
         if self.min_points < 2 or self.iterations < 1 or self.max_side_px < 16:
             raise ValueError("RefineOptions: min_points >= 2, iterations >= 1, max_side_px >= 16")
+        if not 0.0 <= self.weight_floor_frac < 1.0:
+            raise ValueError("RefineOptions: weight_floor_frac must be in [0, 1)")
 
 
 @dataclass(frozen=True)
@@ -190,130 +202,201 @@ def _top_view_remap(gray, camera, T, nx, nz, x0m, z0m, sx, sz) -> _TopView:
 
 def _to_image(H: np.ndarray, x: np.ndarray, z: np.ndarray) -> np.ndarray:
     q = np.stack([x, z, np.ones_like(x)], axis=-1) @ H.T
-    return q[:, :2] / q[:, 2:3]
+    return q[..., :2] / q[..., 2:3]
 
 
-def _edge_points(tv: _TopView, img: np.ndarray, H: np.ndarray, lines: np.ndarray, centre: float,
-                 half: int,
-                 across_cols: bool, sign: float, min_strength: float, moment_half: int,
-                 top_px_per_image_px: float) -> np.ndarray:
-    """Undistorted image points (n, 2) of one side's edge, one per top-view line crossing it.
+@dataclass(frozen=True)
+class _Side:
+    """One side of one bar to search: its top-view lines and window (see :func:`_edge_points`)."""
+
+    index: int          # bar * 4 + (0 left, 1 right, 2 near, 3 far)
+    lines: np.ndarray   # top-view rows (left/right) or columns (near/far) crossing the side
+    start: int          # first top-view position of the window along the lines
+    n_pos: int          # window length, samples
+    moment: int         # half window of the centroid, top-view px
+    across_cols: bool   # the lines are rows (the side runs along z_R)
+    sign: float         # +1 dark-to-bright along the position, -1 bright-to-dark
+
+
+def _edge_points(tv: _TopView, img: np.ndarray, H: np.ndarray, sides: list[_Side],
+                 min_strength: float, top_px_per_image_px: float, floor_frac: float = 0.0
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Undistorted image points (n, 2) of the edges of ``sides`` (all of one orientation), one
+    per top-view line crossing a side, and the side index of each point.
 
     Along each line the forward differences of the top view (sign-flipped for a bright-to-dark
-    side) are searched for their largest value within ``half`` top-view px of ``centre``; the
-    edge is the centroid of the positive differences within ``moment_half`` of it, taken in
-    *image* coordinates: the differences sit at the images (through ``H``) of the midpoints
-    between samples, and ``sum(d_i u_i) / sum(d_i)`` is the "area" edge position along the
-    image line, exact for an area-sampled step and free of the top view's non-uniform scale
-    (a centroid in top-view coordinates is biased where the perspective compresses one side).
+    side) are searched for their largest value in the window (away from its ends by the
+    centroid half window); the edge is the centroid of the differences within ``moment`` of it
+    (mean-shift centred), each weighed by its excess over ``floor_frac`` of the line's largest
+    one, taken in *image* coordinates: the differences sit at
+    the images (through ``H``) of the midpoints between samples, and ``sum(d_i u_i) / sum(d_i)``
+    is the "area" edge position along the image line, exact for an area-sampled step and free
+    of the top view's non-uniform scale (a centroid in top-view coordinates is biased where the
+    perspective compresses one side). Sides with the same window length and centroid window
+    are searched together in one vectorised pass.
     """
-    valid = tv.valid
-    n_len = img.shape[1] if across_cols else img.shape[0]
-    n_lines = img.shape[0] if across_cols else img.shape[1]
-    lines = lines[(lines >= 0) & (lines < n_lines)]
-    pos = int(round(centre)) + np.arange(-half - moment_half - 1, half + moment_half + 2)
-    pos = pos[(pos >= 0) & (pos < n_len)]
-    if lines.size == 0 or pos.size < 2 * moment_half + 4:
-        return np.zeros((0, 2))
-    if across_cols:
-        V = img[np.ix_(lines, pos)]
-        ok = valid[np.ix_(lines, pos)].all(axis=1)
-    else:
-        V = img[np.ix_(pos, lines)].T
-        ok = valid[np.ix_(pos, lines)].all(axis=0)
-    d = sign * (V[:, 1:] - V[:, :-1])  # at pos + 0.5, grey levels per top-view px
-    mid = pos[:-1] + 0.5
-    m = moment_half
-    k = np.argmax(d[:, m:d.shape[1] - m], axis=1) + m
-    r = np.arange(len(lines))
-    peak = d[r, k] * top_px_per_image_px  # grey levels per image px
-    keep = ok & (peak >= min_strength) & (k > m) & (k < d.shape[1] - m - 1)
-    if not keep.any():
-        return np.zeros((0, 2))
-    lines, k = lines[keep], k[keep]
-    dk = d[keep]
-    rows = np.arange(len(k))[:, None]
-    offs = np.arange(-m, m + 1)[None, :]
-    for _ in range(2):  # mean shift: centre the window on the centroid, not on the first maximum
-        win = np.clip(k[:, None] + offs, 0, dk.shape[1] - 1)
-        w = np.maximum(dk[rows, win], 0.0)
+    out_uv, out_side = [], []
+    groups: dict[tuple[int, int], list[_Side]] = {}
+    for sd in sides:
+        groups.setdefault((sd.n_pos, sd.moment), []).append(sd)
+    for (n_pos, m), group in groups.items():
+        lines = np.concatenate([sd.lines for sd in group])
+        if lines.size == 0:
+            continue
+        sizes = [sd.lines.size for sd in group]
+        starts = np.repeat(np.array([sd.start for sd in group]), sizes)
+        sign = np.repeat(np.array([sd.sign for sd in group], np.float32), sizes)
+        index = np.repeat(np.array([sd.index for sd in group]), sizes)
+        across = group[0].across_cols
+        pos = starts[:, None] + np.arange(n_pos)[None, :]
+        if across:
+            V = img[lines[:, None], pos]
+            ok = tv.valid[lines[:, None], pos].all(axis=1)
+        else:
+            V = img[pos, lines[:, None]]
+            ok = tv.valid[pos, lines[:, None]].all(axis=1)
+        d = sign[:, None] * (V[:, 1:] - V[:, :-1])  # at pos + 0.5, grey levels per top-view px
+        D = d.shape[1]
+        k = np.argmax(d[:, m:D - m], axis=1) + m
+        r = np.arange(len(lines))
+        peak = d[r, k] * top_px_per_image_px  # grey levels per image px
+        keep = ok & (peak >= min_strength) & (k > m) & (k < D - m - 1)
+        if not keep.any():
+            continue
+        lines, k, starts, index = lines[keep], k[keep], starts[keep], index[keep]
+        dk = d[keep]
+        rows = np.arange(len(k))[:, None]
+        offs = np.arange(-m, m + 1)[None, :]
+        for _ in range(2):  # mean shift: centre the window on the centroid, not the first max
+            win = np.clip(k[:, None] + offs, 0, D - 1)
+            w = np.maximum(dk[rows, win], 0.0)
+            sw = w.sum(axis=1)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                c = (w * win).sum(axis=1) / sw
+            k = np.where(sw > 0, np.clip(np.rint(c), m, D - 1 - m), k).astype(int)
+        win = k[:, None] + offs
+        # weights: the steps above floor_frac of the line's largest one (low-level texture on
+        # one side of the edge would pull the centroid towards that side)
+        w = dk[rows, win]
+        w = np.maximum(w - floor_frac * np.max(w, axis=1, keepdims=True), 0.0)
+        t = (starts[:, None] + win) + 0.5  # top-view positions of the differences
+        li = np.broadcast_to(lines[:, None].astype(np.float64), t.shape)
+        if across:
+            xs, zs = tv.x0_m + t / tv.sx, tv.z0_m + li / tv.sz
+        else:
+            xs, zs = tv.x0_m + li / tv.sx, tv.z0_m + t / tv.sz
+        uv = _to_image(H, xs, zs)
         sw = w.sum(axis=1)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            c = (w * win).sum(axis=1) / sw
-        k = np.where(sw > 0, np.clip(np.rint(c), m, dk.shape[1] - 1 - m), k).astype(int)
-    win = k[:, None] + offs
-    w = np.maximum(dk[rows, win], 0.0)
-    t = mid[win]  # top-view positions of the differences
-    li = np.broadcast_to(lines[:, None].astype(np.float64), t.shape)
-    if across_cols:
-        xs, zs = tv.x0_m + t / tv.sx, tv.z0_m + li / tv.sz
-    else:
-        xs, zs = tv.x0_m + li / tv.sx, tv.z0_m + t / tv.sz
-    uv = _to_image(H, xs.ravel(), zs.ravel()).reshape(t.shape + (2,))
-    sw = w.sum(axis=1)
-    good = sw > 0
-    return (w[good, :, None] * uv[good]).sum(axis=1) / sw[good, None]
+        good = sw > 0
+        out_uv.append((w[good, :, None] * uv[good]).sum(axis=1) / sw[good, None])
+        out_side.append(index[good])
+    if not out_uv:
+        return np.zeros((0, 2)), np.zeros(0, np.intp)
+    return np.concatenate(out_uv), np.concatenate(out_side)
 
 
-def _fit_line(pts: np.ndarray):
-    """TLS line through pts (n, 2) with one 3-sigma rejection: (centroid, dir, normal, sigma,
-    n, S = sum of squared positions along the line, kept points)."""
-    for _ in range(2):
-        c = pts.mean(axis=0)
-        _, _, Vt = np.linalg.svd(pts - c, full_matrices=False)
-        d, nrm = Vt[0], Vt[1]
-        res = (pts - c) @ nrm
-        sigma = float(np.sqrt(np.mean(res**2))) if len(pts) > 2 else 0.0
-        keep = np.abs(res) <= max(3.0 * sigma, 0.3)
-        if keep.all() or keep.sum() < 3:
+def _fit_lines(pts: np.ndarray, side: np.ndarray, n_sides: int, min_points: int):
+    """TLS line per side through its points, with one 3-sigma rejection round, all sides at once.
+
+    Returns ``(centroid (S, 2), direction (S, 2), normal (S, 2), sigma (S,), n (S,), S (S,))``:
+    per side the centroid and unit direction / normal of the line, the rms normal residual
+    (0 for two points), the points kept and the sum of their squared positions along the line
+    from the centroid. Sides with fewer than ``min_points`` points (before the rejection) have
+    ``n = 0``.
+    """
+    found = np.bincount(side, minlength=n_sides) >= min_points
+    keep = np.ones(len(pts), bool)
+    for rnd in range(2):
+        wk = keep.astype(np.float64)
+        n = np.bincount(side, wk, n_sides)
+        nn = np.maximum(n, 1.0)
+        c = np.column_stack([np.bincount(side, wk * pts[:, 0], n_sides),
+                             np.bincount(side, wk * pts[:, 1], n_sides)]) / nn[:, None]
+        q = pts - c[side]
+        sxx = np.bincount(side, wk * q[:, 0] ** 2, n_sides)
+        syy = np.bincount(side, wk * q[:, 1] ** 2, n_sides)
+        sxy = np.bincount(side, wk * q[:, 0] * q[:, 1], n_sides)
+        # principal axis of the 2 x 2 scatter matrix (closed form)
+        ang = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)
+        d = np.column_stack([np.cos(ang), np.sin(ang)])
+        nrm = np.column_stack([-d[:, 1], d[:, 0]])
+        res = np.sum(q * nrm[side], axis=1)
+        sigma = np.sqrt(np.bincount(side, wk * res**2, n_sides) / nn)
+        sigma = np.where(n > 2, sigma, 0.0)
+        if rnd == 1:
             break
-        pts = pts[keep]
-    s = (pts - c) @ d
-    return c, d, nrm, sigma, len(pts), float(np.sum(s * s))
+        new = keep & (np.abs(res) <= np.maximum(3.0 * sigma[side], 0.3))
+        # refit a side only if something was rejected and at least 3 points remain
+        n_new = np.bincount(side, new.astype(np.float64), n_sides)
+        redo = (n_new < n) & (n_new >= 3)
+        if not redo.any():
+            break
+        keep = np.where(redo[side], new, keep)
+    along = np.sum(q * d[side], axis=1)
+    S = np.bincount(side, wk * along**2, n_sides)
+    n = np.where(found, n, 0.0)
+    return c, d, nrm, sigma, n, S
 
 
-def _corner(l1, l2, floor: float):
-    c1, d1, n1, s1, k1, S1 = l1
-    c2, d2, n2, s2, k2, S2 = l2
-    N = np.vstack([n1, n2])
-    if abs(np.linalg.det(N)) < 1e-6:
-        return np.full(2, np.nan), np.full((2, 2), np.nan)
-    x = np.linalg.solve(N, np.array([n1 @ c1, n2 @ c2]))
-    var = []
-    for c, d, s, k, S in ((c1, d1, s1, k1, S1), (c2, d2, s2, k2, S2)):
-        sig2 = max(s, floor) ** 2 * k / max(k - 2, 1)  # unbiased: 2 line parameters
-        t = (x - c) @ d
-        var.append(sig2 * (1.0 / k + t * t / max(S, 1e-12)))
+def _corners(fits, la: np.ndarray, lb: np.ndarray, floor: float):
+    """Intersections (..., 2) of lines ``la`` and ``lb`` and their covariances (..., 2, 2):
+    with the normal offset variance ``var_i(s) = sigma_i^2 (1/n_i + s^2 / S_i)`` of line i at
+    the corner (``s`` along the line from its centroid), ``Sigma = N^-1 diag(var_1, var_2)
+    N^-T``; NaN where the lines are (nearly) parallel."""
+    c, d, nrm, sigma, n, S = fits
+    N = np.stack([nrm[la], nrm[lb]], axis=-2)  # (..., 2, 2)
+    det = N[..., 0, 0] * N[..., 1, 1] - N[..., 0, 1] * N[..., 1, 0]
+    bad = np.abs(det) < 1e-6
+    N = np.where(bad[..., None, None], np.eye(2), N)
+    rhs = np.stack([np.sum(nrm[la] * c[la], -1), np.sum(nrm[lb] * c[lb], -1)], axis=-1)
     Ni = np.linalg.inv(N)
-    return x, Ni @ np.diag(var) @ Ni.T
+    x = np.einsum("...ij,...j->...i", Ni, rhs)
+    var = []
+    for li in (la, lb):
+        k = np.maximum(n[li], 1.0)
+        sig2 = np.maximum(sigma[li], floor) ** 2 * k / np.maximum(k - 2.0, 1.0)  # 2 parameters
+        t = np.sum((x - c[li]) * d[li], axis=-1)
+        var.append(sig2 * (1.0 / k + t * t / np.maximum(S[li], 1e-12)))
+    cov = np.einsum("...ik,...k,...jk->...ij", Ni, np.stack(var, axis=-1), Ni)
+    x[bad] = np.nan
+    cov[bad] = np.nan
+    return x, cov
 
 
-def _contrast(tv: _TopView, bar) -> float:
-    """Mean grey level inside the middle of ``bar`` minus that of strips outside its sides."""
-    W, L = bar.width_m, bar.length_m
+def _contrast(tv: _TopView, marker) -> np.ndarray:
+    """(B,) mean grey level inside the middle of each bar minus that of the brightest of the
+    strips just outside its four sides (``-inf`` where the top view holds no part of them);
+    rectangle means from integral images of the valid top view."""
+    valid = tv.valid.astype(np.float64)
+    S_img = cv2.integral(np.where(tv.valid, tv.image, 0.0).astype(np.float64))
+    S_n = cv2.integral(valid)
+    hh, ww = tv.image.shape
+    bars = marker.bars
+    xl = np.array([b.x_left_m for b in bars])
+    xr = np.array([b.x_right_m for b in bars])
+    zn = np.array([b.z_near_m for b in bars])
+    zf = np.array([b.z_far_m for b in bars])
+    W, L = xr - xl, zf - zn
+    # inside, left, right, near and far strips: (5, B) rectangles in R
+    x0 = np.stack([xl + 0.25 * W, xl - 0.35 * W, xr + 0.1 * W, xl + 0.2 * W, xl + 0.2 * W])
+    x1 = np.stack([xr - 0.25 * W, xl - 0.1 * W, xr + 0.35 * W, xr - 0.2 * W, xr - 0.2 * W])
+    z0 = np.stack([zn + 0.25 * L, zn + 0.2 * L, zn + 0.2 * L, zn - 0.2 * L, zf + 0.05 * L])
+    z1 = np.stack([zf - 0.25 * L, zf - 0.2 * L, zf - 0.2 * L, zn - 0.05 * L, zf + 0.2 * L])
+    j0 = np.clip(np.ceil((x0 - tv.x0_m) * tv.sx), 0, ww).astype(int)
+    j1 = np.clip(np.floor((x1 - tv.x0_m) * tv.sx), -1, ww - 1).astype(int)
+    i0 = np.clip(np.ceil((z0 - tv.z0_m) * tv.sz), 0, hh).astype(int)
+    i1 = np.clip(np.floor((z1 - tv.z0_m) * tv.sz), -1, hh - 1).astype(int)
+    empty = (j1 < j0) | (i1 < i0)
+    j1, i1 = np.maximum(j1, j0 - 1), np.maximum(i1, i0 - 1)  # empty boxes sum to 0
 
-    def mean(x0: float, x1: float, z0: float, z1: float) -> tuple[float, int]:
-        j0, j1 = int(np.ceil((x0 - tv.x0_m) * tv.sx)), int(np.floor((x1 - tv.x0_m) * tv.sx))
-        i0, i1 = int(np.ceil((z0 - tv.z0_m) * tv.sz)), int(np.floor((z1 - tv.z0_m) * tv.sz))
-        j0, i0 = max(j0, 0), max(i0, 0)
-        j1, i1 = min(j1, tv.image.shape[1] - 1), min(i1, tv.image.shape[0] - 1)
-        if j1 < j0 or i1 < i0:
-            return 0.0, 0
-        v = tv.valid[i0:i1 + 1, j0:j1 + 1]
-        if not v.any():
-            return 0.0, 0
-        return float(tv.image[i0:i1 + 1, j0:j1 + 1][v].mean()), int(v.sum())
+    def rect(S: np.ndarray) -> np.ndarray:
+        return S[i1 + 1, j1 + 1] - S[i0, j1 + 1] - S[i1 + 1, j0] + S[i0, j0]
 
-    xl, xr, zn, zf = bar.x_left_m, bar.x_right_m, bar.z_near_m, bar.z_far_m
-    inside, n_in = mean(xl + 0.25 * W, xr - 0.25 * W, zn + 0.25 * L, zf - 0.25 * L)
-    strips = [mean(xl - 0.35 * W, xl - 0.1 * W, zn + 0.2 * L, zf - 0.2 * L),
-              mean(xr + 0.1 * W, xr + 0.35 * W, zn + 0.2 * L, zf - 0.2 * L),
-              mean(xl + 0.2 * W, xr - 0.2 * W, zn - 0.2 * L, zn - 0.05 * L),
-              mean(xl + 0.2 * W, xr - 0.2 * W, zf + 0.05 * L, zf + 0.2 * L)]
-    outs = [m for m, n in strips if n > 0]
-    if n_in == 0 or not outs:
-        return -np.inf
-    return inside - max(outs)
+    cnt = np.where(empty, 0.0, np.rint(rect(S_n)))
+    mean = rect(S_img) / np.maximum(cnt, 1.0)
+    outside = np.max(np.where(cnt[1:] > 0, mean[1:], -np.inf), axis=0)
+    ok = (cnt[0] > 0) & np.isfinite(outside)
+    return np.where(ok, mean[0] - np.where(ok, outside, 0.0), -np.inf)
 
 
 def refine_corners(gray: np.ndarray, camera: Camera, marker, H_RtoU: np.ndarray,
@@ -336,7 +419,14 @@ def refine_corners(gray: np.ndarray, camera: Camera, marker, H_RtoU: np.ndarray,
     corners = np.full((B, 4, 2), np.nan)
     cov = np.full((B, 4, 2, 2), np.nan)
     sig = np.full((B, 4), np.nan)
-    for _ in range(int(o.iterations)):
+    # corner c of bar b is the intersection of sides (0 left, 1 right, 2 near, 3 far)
+    pair_a = 4 * np.arange(B)[:, None] + np.array([0, 1, 1, 0])[None, :]
+    pair_b = 4 * np.arange(B)[:, None] + np.array([2, 2, 3, 3])[None, :]
+    for it in range(int(o.iterations)):
+        # the weight floor only on the near / far sides (the bar height) and in the last round:
+        # the earlier rounds (which place the top view and decide which bars are confirmed)
+        # keep the plain centroid
+        floor = o.weight_floor_frac if it == int(o.iterations) - 1 else 0.0
         # image px per metre at the marker centre, along x_R and z_R
         xc, zc = 0.5 * (x_lo + x_hi), 0.5 * marker.far_z_m
         e = 0.5
@@ -358,9 +448,9 @@ def refine_corners(gray: np.ndarray, camera: Camera, marker, H_RtoU: np.ndarray,
                                   borderType=cv2.BORDER_REPLICATE)  # smoothed along the rows' z
         along_x = cv2.sepFilter2D(tv.image, -1, k121, np.ones(1, np.float32),
                                   borderType=cv2.BORDER_REPLICATE)
-        new_c = np.full((B, 4, 2), np.nan)
-        new_cov = np.full((B, 4, 2, 2), np.nan)
-        new_sig = np.full((B, 4), np.nan)
+        n_rows, n_cols = tv.image.shape
+        col_sides: list[_Side] = []
+        row_sides: list[_Side] = []
         for bi, bar in enumerate(bars):
             L = bar.z_far_m - bar.z_near_m
             W = bar.x_right_m - bar.x_left_m
@@ -368,35 +458,39 @@ def refine_corners(gray: np.ndarray, camera: Camera, marker, H_RtoU: np.ndarray,
                              int(np.floor((bar.z_far_m - o.corner_frac * L - tv.z0_m) * sz)) + 1)
             cols = np.arange(int(np.ceil((bar.x_left_m + o.corner_frac * W - tv.x0_m) * sx)),
                              int(np.floor((bar.x_right_m - o.corner_frac * W - tv.x0_m) * sx)) + 1)
+            rows = rows[(rows >= 0) & (rows < n_rows)]
+            cols = cols[(cols >= 0) & (cols < n_cols)]
             hx = max(2, int(round(o.search_frac * W * sx)))
             hz = max(2, int(round(o.search_frac_z * L * sz)))
             mh_x = max(1, min(int(round(o.moment_px * sx / px_x)), int(W * sx / 3)))
             mh_z = max(1, min(int(round(o.moment_px * sz / px_z)), int(L * sz / 3)))
-            lines = []
-            for sign, x_or_z, across_cols, half in (
-                    (+1.0, bar.x_left_m, True, hx),    # left: dark -> bright along +x
-                    (-1.0, bar.x_right_m, True, hx),   # right
-                    (+1.0, bar.z_near_m, False, hz),   # near: dark -> bright along +z
-                    (-1.0, bar.z_far_m, False, hz)):   # far
-                if across_cols:
-                    pts = _edge_points(tv, along_z, H, rows, (x_or_z - tv.x0_m) * sx, half,
-                                       True, sign, o.min_strength, mh_x, sx / px_x)
-                else:
-                    pts = _edge_points(tv, along_x, H, cols, (x_or_z - tv.z0_m) * sz, half,
-                                       False, sign, o.min_strength, mh_z, sz / px_z)
-                if len(pts) < o.min_points:
-                    lines = None
-                    break
-                lines.append(_fit_line(pts))
-            if lines is None:
-                continue
-            if _contrast(tv, bar) < o.min_contrast:
-                continue
-            Lf, Rf, Nf, Ff = lines
-            for ci, (a, b) in enumerate(((Lf, Nf), (Rf, Nf), (Rf, Ff), (Lf, Ff))):
-                new_c[bi, ci], new_cov[bi, ci] = _corner(a, b, o.sigma_floor_px)
-                new_cov[bi, ci] += o.corner_sigma_floor_px**2 * np.eye(2)
-            new_sig[bi] = [ln[3] for ln in lines]
+            for si, (sign, x_or_z, across, half, m, lines, n_len, origin, scale) in enumerate((
+                    (+1.0, bar.x_left_m, True, hx, mh_x, rows, n_cols, tv.x0_m, sx),   # left
+                    (-1.0, bar.x_right_m, True, hx, mh_x, rows, n_cols, tv.x0_m, sx),  # right
+                    (+1.0, bar.z_near_m, False, hz, mh_z, cols, n_rows, tv.z0_m, sz),  # near
+                    (-1.0, bar.z_far_m, False, hz, mh_z, cols, n_rows, tv.z0_m, sz))):  # far
+                centre = int(round((x_or_z - origin) * scale))
+                p0 = max(0, centre - half - m - 1)
+                p1 = min(n_len, centre + half + m + 2)
+                if lines.size == 0 or p1 - p0 < 2 * m + 4:
+                    continue
+                (col_sides if across else row_sides).append(
+                    _Side(4 * bi + si, lines, p0, p1 - p0, m, across, sign))
+        uv_c, side_c = _edge_points(tv, along_z, H, col_sides, o.min_strength, sx / px_x)
+        uv_r, side_r = _edge_points(tv, along_x, H, row_sides, o.min_strength, sz / px_z,
+                                    floor)
+        uv = np.concatenate([uv_c, uv_r])
+        side = np.concatenate([side_c, side_r])
+        fits = _fit_lines(uv, side, 4 * B, int(o.min_points))
+        bar_ok = np.all(fits[4].reshape(B, 4) > 0, axis=1)
+        bar_ok &= _contrast(tv, marker) >= o.min_contrast
+        if not bar_ok.any():
+            raise PoseError("no bar found in the top view")
+        new_c, new_cov = _corners(fits, pair_a, pair_b, o.sigma_floor_px)
+        new_cov = new_cov + o.corner_sigma_floor_px**2 * np.eye(2)
+        new_c[~bar_ok] = np.nan
+        new_cov[~bar_ok] = np.nan
+        new_sig = np.where(bar_ok[:, None], fits[3].reshape(B, 4), np.nan)
         found = np.all(np.isfinite(new_c.reshape(B, -1)), axis=1)
         if not found.any():
             raise PoseError("no bar found in the top view")

@@ -1,0 +1,334 @@
+"""The vectorised stages 1, 2 and 5 against straightforward reference implementations.
+
+The fast paths (candidate-first extremum search, the column scan without a transpose and in a
+region only, chains as connected components of the point graph, all branching chains at once,
+every side of every bar in one pass) must give the same points, chains and lines as the plain
+definitions they replace; the references here are written for clarity, not speed.
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from datasets.runway import load_marker
+from vision import DetectorOptions, MarkerDetector
+from vision.chains import ChainOptions, _components, _main_branch, chain_segments, \
+    chain_segments_many
+from vision.edges import EdgeKind, EdgeOptions, ScanRegion, column_scan, detect_edges
+from vision.quads import clamp_region, find_quads, side_pairs
+from vision.refine import _contrast, _corners, _fit_lines, _TopView, top_view
+
+from test_vision_images import approach_pose, render_marker_image, small_camera
+
+MARKER = load_marker("septfonds")
+
+
+# --- stage 1 --------------------------------------------------------------------------------------
+def _reference_scan(response: np.ndarray, threshold: float, positive: bool):
+    """Extrema along each row by the definition: >= left, > right, beyond the threshold."""
+    r = response.astype(np.int64) * (1 if positive else -1)
+    c, left, right = r[:, 1:-1], r[:, :-2], r[:, 2:]
+    m = (c > threshold) & (c >= left) & (c > right)
+    line, pos = np.nonzero(m)
+    pos = pos + 1
+    vl, vc, vr = (r[line, pos + k].astype(np.float64) for k in (-1, 0, 1))
+    den = vl - 2 * vc + vr
+    off = np.clip(np.where(den < 0, 0.5 * (vl - vr) / np.where(den < 0, den, 1.0), 0.0), -.5, .5)
+    return line, pos, pos + off, vc
+
+
+def _reference_edges(gray: np.ndarray, options: EdgeOptions):
+    """Stage 1 as the seed describes it: Sobel rows of the image and of its transpose."""
+    out = {}
+    for img, kinds in ((gray, (EdgeKind.LEFT, EdgeKind.RIGHT)),
+                       (gray.T.copy(), (EdgeKind.TOP, EdgeKind.BOTTOM))):
+        resp = cv2.Sobel(img, cv2.CV_16S, 1, 0, ksize=3)[1:-1:options.row_step]
+        for kind, positive in zip(kinds, (True, False)):
+            out[kind] = _reference_scan(resp, options.threshold, positive) + (resp.shape,)
+    return out
+
+
+@given(seed=st.integers(0, 10_000), h=st.integers(16, 70), w=st.integers(16, 70),
+       step=st.integers(1, 3), threshold=st.sampled_from([20.0, 60.0, 60.5, 300.0]))
+def test_edges_equal_the_reference_scan(seed, h, w, step, threshold):
+    rng = np.random.default_rng(seed)
+    g = cv2.GaussianBlur(rng.integers(0, 256, (h, w), dtype=np.uint8), (3, 3), 0.8)
+    options = EdgeOptions(threshold=threshold, row_step=step)
+    got, ref = detect_edges(g, options), _reference_edges(g, options)
+    for kind in EdgeKind:
+        line, pos, sub, strength, shape = ref[kind]
+        p = got[kind]
+        assert p.scan_shape == shape
+        assert np.array_equal(p.line, line) and np.array_equal(p.pos, pos)
+        assert np.array_equal(p.pos_sub_px, sub) and np.array_equal(p.strength, strength)
+
+
+@given(seed=st.integers(0, 10_000), block=st.sampled_from([4, 8, 16]))
+def test_column_scan_in_a_region_is_the_full_scan_restricted_to_it(seed, block):
+    rng = np.random.default_rng(seed)
+    h, w = rng.integers(20, 90, 2)
+    g = cv2.GaussianBlur(rng.integers(0, 256, (h, w), dtype=np.uint8), (3, 3), 0.8)
+    blocks = rng.random((-(-h // block), -(-w // block))) < 0.3
+    region = ScanRegion(block, blocks)
+    full, part = column_scan(g), column_scan(g, region=region)
+    for kind in (EdgeKind.TOP, EdgeKind.BOTTOM):
+        f = full[kind]
+        xy = np.rint(f.xy_px()).astype(int)  # x = scanned column, y = row
+        inside = blocks[xy[:, 1] // block, xy[:, 0] // block]
+        p = part[kind]
+        assert p.scan_shape == f.scan_shape
+        assert np.array_equal(p.line, f.line[inside]) and np.array_equal(p.pos, f.pos[inside])
+        assert np.array_equal(p.pos_sub_px, f.pos_sub_px[inside])
+
+
+def test_threshold_is_exact_for_integer_and_float_responses():
+    """The 8-bit magnitude shortcut of integer responses and the plain comparison of float ones
+    both keep exactly the extrema strictly above the threshold."""
+    from vision.edges import scan_extrema
+
+    for dtype, peak in ((np.int16, 61), (np.float32, 60.3)):
+        r = np.array([[0, 10, peak, 30, 0, -80, -90, -10, 0]], dtype=dtype)
+        assert scan_extrema(r, 60.0, True)[1].tolist() == [2]
+        assert scan_extrema(r, float(peak), True)[1].tolist() == []
+        assert scan_extrema(r, 89.5, False)[1].tolist() == [6]
+    big = np.array([[0, 300, 900, 300, 0]], dtype=np.int16)  # above the 8-bit range
+    assert scan_extrema(big, 899.0, True)[1].tolist() == [2]
+    assert scan_extrema(big, 900.0, True)[1].tolist() == []
+
+
+def test_column_scan_rejects_a_region_of_the_wrong_size():
+    g = np.zeros((40, 50), np.uint8)
+    with pytest.raises(ValueError, match="region grid"):
+        column_scan(g, region=ScanRegion(16, np.ones((2, 2), bool)))
+
+
+# --- stage 2 --------------------------------------------------------------------------------------
+def _partition(labels: np.ndarray) -> set[frozenset[int]]:
+    groups: dict[int, set[int]] = {}
+    for i, lab in enumerate(labels.tolist()):
+        groups.setdefault(lab, set()).add(i)
+    return {frozenset(v) for v in groups.values()}
+
+
+@given(seed=st.integers(0, 10_000), n=st.integers(1, 120), link=st.integers(1, 5))
+def test_chains_are_the_components_of_the_widened_scan_mask(seed, n, link):
+    """The point graph gives the partition of cv2.connectedComponents on the scan mask with
+    every point widened to link_px along its line (the definition of a chain)."""
+    rng = np.random.default_rng(seed)
+    shape = (12, 40)
+    flat = rng.choice(shape[0] * shape[1], size=min(n, shape[0] * shape[1]), replace=False)
+    line, pos = np.sort(flat) // shape[1], np.sort(flat) % shape[1]
+    n_lab, lab = _components(line, pos, shape[1], link)
+    mask = np.zeros(shape, np.uint8)
+    mask[line, pos] = 1
+    if link > 1:
+        mask = cv2.dilate(mask, np.ones((1, link), np.uint8))
+    _, ref = cv2.connectedComponents(mask, connectivity=8)
+    assert _partition(lab) == _partition(ref[line, pos])
+    # labels 1..n in the order of each chain's first point
+    firsts = [int(np.nonzero(lab == k)[0][0]) for k in range(1, n_lab)]
+    assert firsts == sorted(firsts) and lab.min() == 1
+
+
+def _reference_main_branch(lab, t, x, n_lab, o: ChainOptions):
+    """The per-chain loop of the definition (ChainOptions docstring)."""
+    w = np.ones_like(t)
+    for c in range(n_lab):
+        idx = np.nonzero(lab == c)[0]
+        lines, counts = np.unique(np.rint(t[idx]), return_counts=True)
+        if (idx.size < max(o.branch_min_points, 4) or not np.any(counts > 1)
+                or idx.size > o.branch_max_per_line * lines.size):
+            continue
+        pts = np.column_stack([t[idx], x[idx]])
+        k = np.unique(np.linspace(0, idx.size - 1, min(o.branch_samples, idx.size)).round()
+                      .astype(int))
+        best, best_inl = -1, None
+        for a in range(len(k)):
+            for b in range(a + 1, len(k)):
+                d = pts[k[b]] - pts[k[a]]
+                nrm = np.hypot(*d)
+                if nrm == 0:
+                    continue
+                n = np.array([-d[1], d[0]]) / nrm
+                inl = np.abs((pts - pts[k[a]]) @ n) <= o.prune_px
+                if inl.sum() > best:
+                    best, best_inl = int(inl.sum()), inl
+        if best_inl is not None:
+            w[idx] = best_inl
+    return w
+
+
+@given(seed=st.integers(0, 10_000), n_chains=st.integers(1, 6))
+def test_all_branching_chains_at_once_equal_the_per_chain_vote(seed, n_chains):
+    rng = np.random.default_rng(seed)
+    lab, t, x = [], [], []
+    for c in range(1, n_chains + 1):
+        n = int(rng.integers(6, 30))
+        lines = np.arange(n) + rng.integers(0, 20)
+        lab.append(np.full(n, c))
+        t.append(1.0 + 2.0 * lines)
+        x.append(50.0 + rng.uniform(-1, 1) * lines + rng.normal(0, 0.3, n))
+        nb = int(rng.integers(0, min(8, n)))  # a side branch on the last lines
+        if nb:
+            main_x = x[-1]
+            lab.append(np.full(nb, c))
+            t.append(1.0 + 2.0 * lines[-nb:])
+            x.append(main_x[-nb:] + 2.0 * np.arange(1, nb + 1))
+    lab, t, x = np.concatenate(lab), np.concatenate(t), np.concatenate(x)
+    o = ChainOptions(link_px=3)
+    got = _main_branch(lab, t, x, n_chains + 1, o)
+    assert np.array_equal(got, _reference_main_branch(lab, t, x, n_chains + 1, o))
+
+
+def test_chains_of_several_kinds_at_once_equal_one_kind_at_a_time():
+    cam = small_camera()
+    R, p = approach_pose(150.0, lateral_m=3.0)
+    img, _, _ = render_marker_image(cam, MARKER, R, p, pixel_noise=2.0)
+    pts = detect_edges(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY))
+    kinds = list(EdgeKind)
+    many = chain_segments_many([pts[k] for k in kinds])
+    for k, seg in zip(kinds, many):
+        one = chain_segments(pts[k])
+        assert seg.kind is k and len(seg) == len(one) > 0
+        assert np.array_equal(seg.p0_px, one.p0_px) and np.array_equal(seg.p1_px, one.p1_px)
+        assert np.array_equal(seg.n_points, one.n_points)
+
+
+# --- stages 1-3 in the detector: the clamp region -------------------------------------------------
+@pytest.mark.parametrize("distance_m, lateral_m", [(120.0, 0.0), (300.0, 6.0), (450.0, -4.0)])
+def test_clamp_region_keeps_the_bar_candidates(distance_m, lateral_m):
+    cam = small_camera()
+    R, p = approach_pose(distance_m, lateral_m=lateral_m)
+    img, und, _ = render_marker_image(cam, MARKER, R, p, pixel_noise=2.0)
+    gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+    pts = detect_edges(gray)
+    segs = {k: chain_segments(v) for k, v in pts.items()}
+    full = find_quads(segs[EdgeKind.LEFT], segs[EdgeKind.RIGHT], segs[EdgeKind.TOP],
+                      segs[EdgeKind.BOTTOM])
+    fast = MarkerDetector(cam, MARKER).candidates(gray)
+    slow = MarkerDetector(cam, MARKER, DetectorOptions(clamp_region=False)).candidates(gray)
+    assert len(full) == len(slow) and np.allclose(full.corners_px, slow.corners_px)
+    # every bar candidate of the full scan is found in the region too (at 120 m the outer
+    # bars' steep sides escape the row scan: docs/vision.md)
+    assert len(full) >= (4 if distance_m < 150 else 6) and len(fast) >= len(full)
+    for c in full.corners_px:
+        assert np.min(np.abs(fast.corners_px - c).reshape(len(fast), -1).max(axis=1)) < 1e-6
+    # and the region is a small part of the image
+    left, right = segs[EdgeKind.LEFT], segs[EdgeKind.RIGHT]
+    region = clamp_region(left, right, *side_pairs(left, right), gray.shape)
+    assert region.blocks.mean() < 0.6
+
+
+# --- stage 5 --------------------------------------------------------------------------------------
+def _reference_fit_line(pts: np.ndarray):
+    """TLS line by SVD, one 3-sigma rejection round (kept when >= 3 points remain)."""
+    def fit(q):
+        c = q.mean(axis=0)
+        _, _, Vt = np.linalg.svd(q - c, full_matrices=False)
+        res = (q - c) @ Vt[1]
+        sigma = float(np.sqrt(np.mean(res**2))) if len(q) > 2 else 0.0
+        return c, Vt[0], Vt[1], sigma, res
+    c, d, n, sigma, res = fit(pts)
+    keep = np.abs(res) <= max(3 * sigma, 0.3)
+    if not keep.all() and keep.sum() >= 3:
+        pts = pts[keep]
+        c, d, n, sigma, res = fit(pts)
+    s = (pts - c) @ d
+    return c, d, n, sigma, len(pts), float(np.sum(s * s))
+
+
+@given(seed=st.integers(0, 10_000), n_sides=st.integers(1, 8))
+def test_all_side_lines_at_once_equal_one_svd_fit_per_side(seed, n_sides):
+    rng = np.random.default_rng(seed)
+    pts, side = [], []
+    for i in range(n_sides):
+        n = int(rng.integers(2, 40))
+        ang = rng.uniform(0, np.pi)
+        s = rng.uniform(-20, 20, n)
+        q = rng.uniform(0, 500, 2) + s[:, None] * [np.cos(ang), np.sin(ang)]
+        q += rng.normal(0, 0.2, (n, 1)) * [-np.sin(ang), np.cos(ang)]
+        if n > 5 and rng.random() < 0.5:
+            q[0] += 5.0 * np.array([-np.sin(ang), np.cos(ang)])  # an outlier
+        pts.append(q)
+        side.append(np.full(n, i))
+    order = rng.permutation(sum(len(q) for q in pts))  # points of the sides interleaved
+    P, S = np.concatenate(pts)[order], np.concatenate(side)[order]
+    c, d, nrm, sigma, n, Ssum = _fit_lines(P, S, n_sides, 2)
+    for i in range(n_sides):
+        rc, rd, rn, rs, rk, rS = _reference_fit_line(np.concatenate(pts)[np.concatenate(side)
+                                                                            == i])
+        assert np.allclose(c[i], rc, atol=1e-9) and n[i] == rk
+        assert abs(abs(d[i] @ rd) - 1) < 1e-9 and abs(abs(nrm[i] @ rn) - 1) < 1e-9
+        assert sigma[i] == pytest.approx(rs, abs=1e-9) and Ssum[i] == pytest.approx(rS, rel=1e-9)
+
+
+def test_corner_covariance_is_the_line_offset_variance_propagated():
+    """Corner of two perpendicular lines (closed form): x solves N x = [n.c], and with N = I
+    the covariance is diag(var_1, var_2) of the two lines' normal offsets at the corner."""
+    c = np.array([[10.0, 0.0], [0.0, 10.0]])
+    d = np.array([[0.0, 1.0], [1.0, 0.0]])
+    nrm = np.array([[1.0, 0.0], [0.0, 1.0]])
+    fits = (c, d, nrm, np.array([0.2, 0.1]), np.array([20.0, 30.0]), np.array([500.0, 800.0]))
+    x, cov = _corners(fits, np.array([0]), np.array([1]), 0.0)
+    assert np.allclose(x[0], [10.0, 10.0])
+    # var of line i at the corner: sigma^2 k/(k-2) (1/k + t^2/S), t = 10 along each line
+    v1 = 0.2**2 * 20 / 18 * (1 / 20 + 100 / 500)
+    v2 = 0.1**2 * 30 / 28 * (1 / 30 + 100 / 800)
+    assert np.allclose(cov[0], np.diag([v1, v2]))
+    # parallel lines: no corner
+    x, cov = _corners(fits, np.array([0]), np.array([0]), 0.0)
+    assert np.all(np.isnan(x)) and np.all(np.isnan(cov))
+
+
+def test_contrast_equals_the_rectangle_means():
+    rng = np.random.default_rng(2)
+    sx, sz = 8.0, 2.0
+    x0, z0 = -15.0, -5.0
+    nx, nz = int(30 * sx), int(26 * sz)
+    img = rng.uniform(40, 60, (nz, nx)).astype(np.float32)
+    valid = np.ones((nz, nx), bool)
+    valid[:, :6] = False
+    for b in MARKER.bars:  # bright bars
+        j0, j1 = int(np.ceil((b.x_left_m - x0) * sx)), int(np.floor((b.x_right_m - x0) * sx))
+        i0, i1 = int(np.ceil((b.z_near_m - z0) * sz)), int(np.floor((b.z_far_m - z0) * sz))
+        img[i0:i1 + 1, j0:j1 + 1] += 100.0
+    tv = _TopView(img, valid, x0, z0, sx, sz)
+    got = _contrast(tv, MARKER)
+
+    def mean(xa, xb, za, zb):
+        j0, j1 = int(np.ceil((xa - x0) * sx)), int(np.floor((xb - x0) * sx))
+        i0, i1 = int(np.ceil((za - z0) * sz)), int(np.floor((zb - z0) * sz))
+        v = valid[max(i0, 0):i1 + 1, max(j0, 0):j1 + 1]
+        return img[max(i0, 0):i1 + 1, max(j0, 0):j1 + 1][v].mean() if v.any() else None
+
+    for k, b in enumerate(MARKER.bars):
+        W, L = b.width_m, b.length_m
+        xl, xr, zn, zf = b.x_left_m, b.x_right_m, b.z_near_m, b.z_far_m
+        inside = mean(xl + .25 * W, xr - .25 * W, zn + .25 * L, zf - .25 * L)
+        outs = [m for m in (mean(xl - .35 * W, xl - .1 * W, zn + .2 * L, zf - .2 * L),
+                            mean(xr + .1 * W, xr + .35 * W, zn + .2 * L, zf - .2 * L),
+                            mean(xl + .2 * W, xr - .2 * W, zn - .2 * L, zn - .05 * L),
+                            mean(xl + .2 * W, xr - .2 * W, zf + .05 * L, zf + .2 * L))
+                if m is not None]
+        assert got[k] == pytest.approx(inside - max(outs), abs=1e-3)
+        assert got[k] > 80.0
+    # nothing of the bars in view: -inf
+    far = _TopView(img, np.zeros_like(valid), x0, z0, sx, sz)
+    assert np.all(_contrast(far, MARKER) == -np.inf)
+
+
+def test_top_view_is_exact_bilinear_resampling():
+    """Identity homography: the top view is the image; shifted by 0.3 px it is the bilinear
+    mix 0.7 / 0.3 of neighbours, without OpenCV's 1/32 px table quantisation (float source)."""
+    cam = small_camera()
+    g = np.random.default_rng(0).integers(0, 256, (cam.intrinsics.height_px,
+                                                    cam.intrinsics.width_px)).astype(np.uint8)
+    H = np.eye(3)
+    tv = top_view(g, cam, H, (10.0, 60.0), (20.0, 50.0), (1.0, 1.0))
+    assert np.array_equal(tv.image, g[20:51, 10:61].astype(np.float32)) and tv.valid.all()
+    tv = top_view(g, cam, H, (10.3, 60.3), (20.0, 50.0), (1.0, 1.0))
+    ref = 0.7 * g[20:51, 10:61].astype(float) + 0.3 * g[20:51, 11:62]
+    assert np.abs(tv.image - ref).max() < 1e-3
