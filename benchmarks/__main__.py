@@ -9,6 +9,7 @@ BENCHMARKS = {
     "render": "benchmarks.bench_render",
     "vision": "benchmarks.bench_vision",
     "fusion": "benchmarks.bench_fusion",
+    "fusion_soak": "benchmarks.bench_fusion_soak",
 }
 
 

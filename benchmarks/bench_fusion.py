@@ -93,6 +93,9 @@ def _speed() -> None:
           f"({len(f.update_ms)} updates; target p99 <= 2 ms)")
     print(f"  output per IMU    median {o['median'] * 1e3:.1f} us, p99 {o['p99'] * 1e3:.1f} us "
           f"(target <= 200 us)")
+    uc = evaluation.latency_summary(getattr(f, "update_cpu_ms", []))
+    if uc["median"] is not None:  # thread CPU time: not inflated by preemption
+        print(f"  update CPU time   median {uc['median']:.2f} ms, p99 {uc['p99']:.2f} ms")
     for k, (mb, nodes, buf) in marks.items():
         print(f"  at record {k:>6}: resident {mb:6.1f} MB, {nodes} nodes, {buf} IMU samples buffered")
     print(f"  baseline: GTSAM preintegration of the {len(imu)} samples alone {base:.3f} s "

@@ -8,8 +8,10 @@
 
 **Pipeline.** IMU samples fill the raw buffer of :class:`fusion.timeline.Timeline`; every
 measurement is checked against the timeline (:class:`~fusion.timeline.Verdict`), waits when it
-is ahead of the IMU, is rejected when older than the window, and otherwise gets a state node
-at its capture time (appended or by splitting an IMU interval). Its factor (``fusion.factors``)
+is ahead of the IMU, is rejected when older than the window, and otherwise either gets a state
+node at its capture time (appended or by splitting an IMU interval; vision by default) or is
+written on its grid anchor node through the IMU increment (``fusion.predicted``; baro, ILS and
+GNSS by default, vision with ``vision_attachment = predict``). Its factor (``fusion.factors``)
 is gated on the innovation and queued; the smoother (:class:`fusion.graph.SmootherGraph`) is
 updated each time the IMU clock crosses a multiple of ``update_period_s``.
 
@@ -18,7 +20,8 @@ correlated over tens of seconds to minutes; fused as white noise they make the s
 overconfident (NEES ~300 instead of 6) and let the ILS localizer's slow error bias the lateral
 estimate. With the defaults they are states of every node (``G``: GNSS, m in N; ``L``, ``E``:
 localizer, glide slope, DDM; ``fusion.graph``), the GNSS model is ``h_gnss(X) + g`` and the ILS
-model ``h_ils(X) + b``; only the rest of the reported variance is white.
+model ``h_ils(X) + b``; only the rest of the reported variance is white. The detector's slow
+error can be a state too (``vision_bias``, off by default: ``fusion.graph``, ``W(k, j)``).
 
 **Camera mount.** With ``camera_extrinsic_correction`` the vision pose factor carries a mount
 correction state per camera (``fusion.graph.vision_pose_corrected_factor``);
@@ -56,7 +59,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -77,16 +80,18 @@ from fusion.factors.gnss import (
 )
 from fusion.factors.ils import glideslope_factor, glideslope_model, localizer_factor, localizer_model
 from fusion.factors.vision import (
-    PointBehindCameraError, key_features_factor, key_features_model, mount_pose,
+    BEHIND_CAMERA_RESIDUAL_PX, PointBehindCameraError, key_features_factor, key_features_model, mount_pose,
     vision_pose_prior_factor, vision_pose_residual,
 )
 from fusion.graph import (
-    B, C, CommitError, E, G, L, NodeCovariance, NodeValue, SmootherGraph, V, X, Z,
+    B, C, CommitError, E, G, L, NodeCovariance, NodeValue, SmootherGraph, V, W, X, Z,
     gnss_biased_position_factor, vision_pose_corrected_factor,
 )
 from fusion.noise import RobustKernel, check_covariance, noise_model
 from fusion.options import Attachment, FusionOptions, SensorFusion, VisionCoupling
-from fusion.predicted import ImuOffset, PoseModel, PredictedTerm, predicted_model
+from fusion.predicted import (
+    ImuOffset, NavModel, PoseModel, PredictedTerm, predicted_model, predicted_nav_model,
+)
 from fusion.outputs import (
     AidStatus, FilterEvent, Output, Reason, Sensor, SmoothedState, StateEstimate,
 )
@@ -98,6 +103,7 @@ _EMPTY = np.zeros(0)
 _EMPTY2 = np.zeros((0, 0))
 _NAN6 = np.full((6, 6), np.nan)
 _NAN3 = np.full((3, 3), np.nan)
+_ZERO6 = np.zeros(6)
 _IMU_REASON = {ImuRejection.TIME_BACKWARDS: Reason.TIME_BACKWARDS,
                ImuRejection.DUPLICATE: Reason.IMU_DUPLICATE, ImuRejection.ABSURD: Reason.IMU_ABSURD}
 #: records that are not measurements (images need the vision front-end first)
@@ -107,6 +113,21 @@ _IGNORED = frozenset({"Truth", "FrameTruth", "CameraFrame"})
 GNSS_DEFAULT_ACCURACY = (3.0, 5.0, 0.3)
 #: largest plausible distance from the runway origin, m (beyond: an absurd fix)
 MAX_RANGE_M = 1e6
+#: latency samples kept per list (``update_ms``, ``output_ms``): ~8 minutes of IMU outputs
+LATENCY_HISTORY = 100_000
+#: plausible GNSS heights above the ellipsoid, m (the Dead Sea shore to far above any approach)
+GNSS_HEIGHT_RANGE_M = (-1_000.0, 50_000.0)
+#: an IMU silent for longer than this is not bridged by holding its last sample: the filter
+#: re-initialises from the next fixes, ns
+IMU_REINIT_GAP_NS = 1_000_000_000
+#: IMU samples rejected as backwards in a row, in order among themselves, over this span: the
+#: IMU clock restarted (reboot, wrap); the filter follows it and re-initialises, ns
+IMU_CLOCK_RESET_NS = 500_000_000
+#: smallest reported GNSS 1-sigma accepted, m or m/s; below it the factor's weight overflows
+MIN_GNSS_SIGMA = 1e-3
+#: smallest eigenvalue of a vision covariance accepted (rad^2, m^2 or px^2); below it GTSAM's
+#: linear system becomes indeterminate
+MIN_VISION_VARIANCE = 1e-12
 
 
 class MeasurementError(ValueError):
@@ -141,6 +162,11 @@ class _Meas:
     #: (pose model, z, R, noise, additive state "z" baro / "l" localizer / "e" glide slope or
     #: None): attach through the IMU (fusion.predicted)
     predict: tuple[PoseModel, np.ndarray, np.ndarray, gtsam.noiseModel.Base, str | None] | None = None
+    #: (model maker ``anchor value -> NavModel``, z, R, noise, additive state "g" GNSS bias or
+    #: None): a vector measurement attached through the IMU (fusion.predicted.NavModel)
+    predict_nav: tuple[Callable[[NodeValue], NavModel], np.ndarray, np.ndarray,
+                       gtsam.noiseModel.Base, str | None] | None = None
+    camera_j: int = 0  #: camera number (vision-error state W(k, j))
 
 
 def _floats(text: str | None, n: int) -> np.ndarray | None:
@@ -212,6 +238,7 @@ class NavigationFilter:
             g = normal_gravity_mps2(self.frame.lat_deg, self.frame.height_m)
             self._note("metadata", f"no usable gravity_mps2; normal gravity {g:.5f} m/s^2 used")
         self.gravity_mps2 = float(g)
+        self._g_inN = np.array([0.0, 0.0, self.gravity_mps2])
         grade = meta.get("imu_grade")
         if options.imu.grade is None and grade not in IMU_GRADES:
             self._note("metadata", f"IMU grade {grade!r} unknown; 'tactical' noise assumed")
@@ -240,8 +267,13 @@ class NavigationFilter:
             self._note("options", "camera_extrinsic_correction applies to the pose coupling only: "
                                   "not estimated with key features")
         self.counts: dict[str, dict[str, Any]] = {}
-        self.update_ms: list[float] = []
-        self.output_ms: list[float] = []
+        #: wall-clock milliseconds of the latest smoother updates and current-state outputs
+        #: (bounded: a replay of any length keeps the last :data:`LATENCY_HISTORY` of each)
+        self.update_ms: deque[float] = deque(maxlen=LATENCY_HISTORY)
+        self.output_ms: deque[float] = deque(maxlen=LATENCY_HISTORY)
+        #: the updates' CPU time of this thread (what a loaded machine does not inflate; not
+        #: kept for the outputs: the clock read costs ~2 us, a sixth of an output)
+        self.update_cpu_ms: deque[float] = deque(maxlen=LATENCY_HISTORY)
         self._gate_cache: dict[tuple[float, int], float] = {}
         self._reset_state()
 
@@ -359,17 +391,40 @@ class NavigationFilter:
         return self._status(m, reason, detail=detail)
 
     # -- IMU ---------------------------------------------------------------------------------
+    #: (first, last, count) of the run of IMU samples rejected as backwards in a row
+    _imu_back_run: tuple[int, int, int] | None = None
+
     def _on_imu(self, s: ImuSample, out: list[Output]) -> None:
         tl = self.timeline
         rej = tl.imu.append(s)
+        if rej is ImuRejection.TIME_BACKWARDS:  # a clock that restarted: follow it, re-initialise
+            run = self._imu_back_run
+            run = (run[0], s.t_ns, run[2] + 1) if run and run[1] < s.t_ns else (s.t_ns, s.t_ns, 1)
+            self._imu_back_run = run
+            if run[1] - run[0] >= IMU_CLOCK_RESET_NS:
+                self._note("reinitialised", f"the IMU clock went back from t={tl.imu.latest_t_ns} "
+                                            f"to t={run[0]} ns and kept going: re-initialising", s.t_ns)
+                self._imu_back_run = None
+                self._reset_state()
+                tl = self.timeline
+                rej = tl.imu.append(s)
         if rej is not None:
             m = _Meas(Sensor.IMU, s.t_ns, s.t_ns, (), None)
             out.append(self._status(m, _IMU_REASON[rej], detail=f"latest IMU t={tl.imu.latest_t_ns}"))
             return
+        self._imu_back_run = None
         t = s.t_ns
         if tl.imu.last_gap_ns > tl.imu.max_gap_ns:
             self._note("imu_gap", f"{tl.imu.last_gap_ns / 1e6:.1f} ms without IMU before t={t}; "
                                   "the previous sample was held", t)
+            if self.initialised and tl.imu.last_gap_ns > IMU_REINIT_GAP_NS:  # no dead reckoning
+                self._note("reinitialised", f"{tl.imu.last_gap_ns / 1e9:.1f} s without IMU: "
+                                            "re-initialising from the next fixes", t)
+                imu = tl.imu
+                self._reset_state()
+                imu.trim_before(t)
+                self.timeline.imu = imu
+                tl = self.timeline
         if not self.initialised:
             tl.imu.trim_before(t - self.options.lag_ns)
             self._try_initialise(out)
@@ -401,22 +456,30 @@ class NavigationFilter:
             h_acc, v_acc, vel_acc = (d if math.isnan(x) else x for x, d in zip(
                 (rec.h_acc_m, rec.v_acc_m, rec.vel_acc_mps), GNSS_DEFAULT_ACCURACY))
             sig = np.array([h_acc, h_acc, v_acc])
-            if not (np.all(sig > 0) and np.all(sig < 1e4) and 0 < vel_acc < 1e3):
+            if not (np.all(sig >= MIN_GNSS_SIGMA) and np.all(sig < 1e4)
+                    and MIN_GNSS_SIGMA <= vel_acc < 1e3):
                 raise MeasurementError(Reason.BAD_VALUE, f"accuracy {sig} m / {vel_acc} m/s")
+            if not GNSS_HEIGHT_RANGE_M[0] < rec.height_m < GNSS_HEIGHT_RANGE_M[1]:
+                raise MeasurementError(Reason.BAD_VALUE, f"height {rec.height_m:.6g} m outside "
+                                       f"{GNSS_HEIGHT_RANGE_M} m")
             p_AinN = np.asarray(self.frame.geodetic_to_ned(rec.lat_deg, rec.lon_deg, rec.height_m), float)
             if not np.all(np.isfinite(p_AinN)) or np.linalg.norm(p_AinN) > MAX_RANGE_M:
                 raise MeasurementError(Reason.BAD_VALUE, f"fix {np.linalg.norm(p_AinN):.0f} m from the runway")
             v_AinN = np.asarray(rec.v_inN_mps, float)
-            if np.linalg.norm(v_AinN) > 500:
-                raise MeasurementError(Reason.BAD_VALUE, f"speed {np.linalg.norm(v_AinN):.0f} m/s")
+            if not float(np.abs(v_AinN).max()) <= 500 or np.linalg.norm(v_AinN) > 500:
+                raise MeasurementError(Reason.BAD_VALUE, f"velocity {v_AinN} m/s")
             if o.gnss_bias:  # the correlated part is the state G(k); the rest is white
                 sig_w = np.sqrt(np.maximum(sig ** 2 - o.gnss_bias_sigma_m ** 2, 0.05 ** 2))
             else:
                 sig_w = sig
-            out = [_Meas(Sensor.GNSS, t, arrival, ("gnss", t), self._gnss_pos(p_AinN, sig_w * o.gnss.sigma_scale), o.gnss)]
+            sp = sig_w * o.gnss.sigma_scale
+            out = [_Meas(Sensor.GNSS, t, arrival, ("gnss", t), self._gnss_pos(p_AinN, sp), o.gnss)]
             out[0].init = ("gnss", p_AinN, v_AinN, sig, vel_acc)
             sv = np.full(3, vel_acc * o.gnss_velocity.sigma_scale)
             out.append(_Meas(Sensor.GNSS_VELOCITY, t, arrival, ("gnss_v", t), self._gnss_vel(v_AinN, sv), o.gnss_velocity))
+            if o.gnss_attachment is Attachment.PREDICT:
+                out[0].predict_nav = self._gnss_pos_predicted(p_AinN, sp)
+                out[1].predict_nav = self._gnss_vel_predicted(t, v_AinN, sv)
             return out
         if isinstance(rec, BaroSample):
             if self.qnh_hpa is None or not math.isfinite(self.elevation_amsl_m):
@@ -461,8 +524,19 @@ class NavigationFilter:
         if isinstance(rec, VisionFix):
             if rec.camera not in self.cameras:
                 raise MeasurementError(Reason.UNKNOWN_CAMERA, f"camera {rec.camera!r} (known: {', '.join(self.cameras) or 'none'})")
+            if not float(np.abs(rec.p_CinR_m).max()) <= MAX_RANGE_M:
+                raise MeasurementError(Reason.BAD_VALUE, f"camera at {rec.p_CinR_m} m in R")
+            for name in ("cov_pose", "cov_key"):
+                cov = getattr(rec, name)
+                low = float(np.linalg.eigvalsh(0.5 * (cov + cov.T))[0])
+                if not low >= MIN_VISION_VARIANCE:
+                    raise MeasurementError(Reason.BAD_VALUE, f"{name} smallest eigenvalue {low:.3g}"
+                                           f" (at least {MIN_VISION_VARIANCE:g} needed)")
             m = _Meas(Sensor.VISION, t, arrival, ("vision", rec.camera, rec.frame_id), self._vision(rec), o.vision)
             m.init = ("vision", rec)
+            if o.vision_predicted:
+                m.predict_nav = self._vision_predicted(rec)
+                m.camera_j = self._camera_index[rec.camera]
             return [m]
         raise MeasurementError(Reason.UNSUPPORTED, f"{type(rec).__name__} is not a measurement")
 
@@ -513,6 +587,78 @@ class NavigationFilter:
             f = factor(X(node.index), ils, R_NR, lever, ddm, _noise(np.array([sigma]), opt))
             return _Model(np.array([ddm - h]), {"x": J}, np.array([[sigma ** 2]]), f)
         return build
+
+    def _gnss_pos_predicted(self, p_AinN: np.ndarray, sig: np.ndarray) -> tuple:
+        """GNSS position through the IMU increment: ``h = p_m + R_m p_AinB [+ g]``."""
+        lever, with_bias = self.p_AinB_m, self.options.gnss_bias
+        eye = np.eye(3)
+
+        def model(R: np.ndarray, p: np.ndarray, v: np.ndarray, gb: np.ndarray | None):
+            h, J = gnss_position_model(R, p, lever)
+            if with_bias:
+                return h + gb, J, None, eye
+            return h, J, None, None
+        return (lambda value: model, p_AinN, np.diag(sig ** 2), _noise(sig, self.options.gnss),
+                "g" if with_bias else None)
+
+    def _gnss_vel_predicted(self, t_ns: int, v_AinN: np.ndarray, sig: np.ndarray) -> tuple:
+        """GNSS velocity through the IMU increment: ``h = v_m + R_m (omega x p_AinB)``, with the
+        gyro sample at the fix time corrected by the anchor's bias estimate."""
+        lever = self.p_AinB_m
+
+        def make(value: NodeValue) -> NavModel:
+            omega = self.timeline.imu.sample_at(t_ns)[1] - np.asarray(value.bias.gyroscope())
+
+            def model(R: np.ndarray, p: np.ndarray, v: np.ndarray, s: np.ndarray | None):
+                h, Jx, Jv = gnss_velocity_model(R, v, omega, lever)
+                return h, Jx, Jv, None
+            return model
+        return make, v_AinN, np.diag(sig ** 2), _noise(sig, self.options.gnss_velocity), None
+
+    def _vision_predicted(self, rec: VisionFix) -> tuple:
+        """Vision fix through the IMU increment (pose or key features, the same models as
+        :meth:`_vision`), ``z = 0`` for the pose residual ``Log(T_meas^-1 T_CtoR(X_m))``."""
+        opt = self.options.vision
+        R_BtoC, p_CinB = self._mounts[rec.camera]
+        robust = RobustKernel(opt.robust.value)
+        R_NR = self.R_NtoR
+        scale2 = opt.sigma_scale ** 2
+        if self.options.vision_coupling is VisionCoupling.POSE:
+            cov = check_covariance(rec.cov_pose, "VisionFix.cov_pose") * scale2
+            T_meas = gtsam.Pose3(gtsam.Rot3(R_from_quat_wxyz(rec.q_CtoR_wxyz)), np.asarray(rec.p_CinR_m, float))
+            T_CtoB = mount_pose(R_BtoC, p_CinB)
+
+            def model(R: np.ndarray, p: np.ndarray, v: np.ndarray, s: np.ndarray | None):
+                e, J = vision_pose_residual(gtsam.Pose3(gtsam.Rot3(R), p), T_CtoB, R_NR, T_meas)
+                return np.asarray(e), J, None, None
+            z = np.zeros(6)
+        else:
+            cov = check_covariance(rec.cov_key, "VisionFix.cov_key") * scale2
+            K = np.asarray(self.cameras[rec.camera].intrinsics.K, float)
+            z = np.asarray(rec.uv_key_px, float).ravel()
+            pts = self.key_points_inR
+            behind = z + BEHIND_CAMERA_RESIDUAL_PX
+            zero = np.zeros((6, 6))
+
+            def model(R: np.ndarray, p: np.ndarray, v: np.ndarray, s: np.ndarray | None):
+                try:
+                    h, J = key_features_model(K, R, p, R_BtoC, p_CinB, R_NR, pts)
+                except PointBehindCameraError:  # inside the smoother: a large constant residual
+                    return behind, zero, None, None
+                return h, J, None, None
+        if not self.options.vision_bias_states:
+            return (lambda value: model, z, cov, noise_model(cov, robust, opt.robust_threshold), None)
+        # the detector's slow error as a state (FusionOptions.vision_bias): h(X) + L w, with
+        # L L^T = cov; the white part is (1 - rho^2) cov
+        rho2 = self.options.vision_bias_fraction ** 2
+        L_fix = np.linalg.cholesky(cov)
+        white = (1.0 - rho2) * cov
+        plain = model
+
+        def biased(R: np.ndarray, p: np.ndarray, v: np.ndarray, w: np.ndarray | None):
+            h, J, J_v, _ = plain(R, p, v, None)
+            return h + L_fix @ w, J, J_v, L_fix
+        return (lambda value: biased, z, white, noise_model(white, robust, opt.robust_threshold), "w")
 
     def _ils_pose_model(self, ils: Any, model: Callable, with_bias: bool) -> PoseModel:
         """``h = ddm(antenna) [+ b]`` with ``b`` the beam's slow error state (``with_bias``)."""
@@ -589,7 +735,7 @@ class NavigationFilter:
             return
         verdict = self.timeline.verdict(m.t_ns)
         if verdict is Verdict.OK:
-            if m.predict is not None and m.build is not None:
+            if (m.predict is not None or m.predict_nav is not None) and m.build is not None:
                 self._place_predicted(m, out)
             else:
                 self._place(m, out)
@@ -624,6 +770,12 @@ class NavigationFilter:
             if m.key in self._seen:
                 out.append(self._status(m, Reason.DUPLICATE))
                 return
+        if m.sensor is Sensor.EXPOSURE and (self.options.vision_predicted
+                                             or not self.options.exposure_nodes):
+            # the frame's fix attaches to its grid anchor or makes its own node: none needed now
+            self._seen[m.key] = m.t_ns
+            out.append(self._status(m, None, detail="no node: the fix places itself"))
+            return
         try:
             # the node exists even if the measurement is then rejected: a split of an IMU
             # interval changes no information, only where the state is represented
@@ -686,7 +838,7 @@ class NavigationFilter:
     def _place_predicted(self, m: _Meas, out: list[Output]) -> None:
         """Fuse ``m`` on its anchor node through the IMU increment (``fusion.predicted``)."""
         g = self._graph()
-        if m.predict is None:
+        if m.predict is None and m.predict_nav is None:
             raise RuntimeError("_place_predicted needs a predicted model")
         if m.key in self._seen:
             out.append(self._status(m, Reason.DUPLICATE))
@@ -695,26 +847,47 @@ class NavigationFilter:
         if anchor is None or anchor.t_ns < self.timeline.acceptance_cutoff_ns():
             out.append(self._status(m, Reason.TOO_OLD, detail="its anchor node left the window"))
             return
-        pose_model, z, R, noise, kind = m.predict
         v = g.value(anchor)
         i = anchor.index
-        bias_value = {"z": v.zb, "l": float(v.ilsb[0]), "e": float(v.ilsb[1]), None: 0.0}[kind]
-        bias_key = {"z": Z(i), "l": L(i), "e": E(i), None: None}[kind]
+        nav = m.predict_nav is not None
+        if nav:
+            make, z, R, noise, kind = m.predict_nav
+        else:
+            pose_model, z, R, noise, kind = m.predict
         try:
             offset = ImuOffset.from_pim(g.preintegrate(self.timeline, anchor.t_ns, m.t_ns, v.bias),
-                                        np.array([0.0, 0.0, self.gravity_mps2]))
-            h, jac = predicted_model(offset, pose_model, v.pose.rotation().matrix(),
-                                     np.asarray(v.pose.translation()), v.vel,
-                                     np.asarray(v.bias.accelerometer()), bias_value)
+                                        self._g_inN)
+            R_a, p_a = v.pose.rotation().matrix(), np.asarray(v.pose.translation())
+            b_acc = np.asarray(v.bias.accelerometer())
+            if nav:
+                pose_model = make(v)
+                s_value = (v.gb if kind == "g" else v.wb.get(m.camera_j, _ZERO6) if kind == "w"
+                           else None)
+                h, jac = predicted_nav_model(offset, pose_model, R_a, p_a, v.vel, b_acc, s_value)
+                J_b = jac.pop("s", None)
+            else:
+                bias_value = {"z": v.zb, "l": float(v.ilsb[0]), "e": float(v.ilsb[1]), None: 0.0}[kind]
+                h, jac = predicted_model(offset, pose_model, R_a, p_a, v.vel, b_acc, bias_value)
+                J_b = jac.pop("z", None)
+        except MeasurementError as exc:
+            out.append(self._status(m, exc.reason, detail=str(exc)))
+            return
         except ValueError as exc:
             out.append(self._status(m, Reason.BAD_VALUE, detail=str(exc)))
             return
-        J_b = jac.pop("z", None)
         if kind is not None and J_b is not None:
             jac[kind] = J_b
-        factor = PredictedTerm(X(i), V(i), B(i), bias_key, offset, pose_model, z, noise)
+        if kind == "w":
+            bias_key: int | None = W(i, m.camera_j)
+            cov = g.newest_cov
+            P_w = cov.wb.get(m.camera_j) if cov is not None else None
+            extra = {"w": P_w if P_w is not None else self.options.vision_bias_fraction ** 2 * np.eye(6)}
+        else:
+            bias_key = {"z": Z, "l": L, "e": E, "g": G, None: lambda _: None}[kind](i)
+            extra = {}
+        factor = PredictedTerm(X(i), V(i), B(i), bias_key, offset, pose_model, z, noise, nav)
         self._seen[m.key] = m.t_ns
-        self._gate_and_queue(m, _Model(z - h, jac, R, factor), out)
+        self._gate_and_queue(m, _Model(z - h, jac, R, factor, extra), out)
 
     def _gate(self, sigma: float, dof: int) -> float:
         key = (sigma, dof)
@@ -730,13 +903,14 @@ class NavigationFilter:
         g = self._graph()
         if g.batch.empty():
             return
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         base = g.newest_committed
         try:
             leaving = g.commit(self.timeline)
         except CommitError as exc:
             self._recover(exc, base, out)
             return
+        self.update_cpu_ms.append((time.thread_time() - c0) * 1e3)
         self.update_ms.append((time.perf_counter() - t0) * 1e3)
         for node, value, cov in leaving:
             out.append(self._smoothed(node, value, cov))
@@ -799,8 +973,13 @@ class NavigationFilter:
             return None
         node, v, pim, t_done = self._out
         if t_ns > t_done:
-            for f, w, dt in self.timeline.imu.segment(t_done, t_ns):
-                pim.integrateMeasurement(f, w, dt)
+            imu = self.timeline.imu
+            piece = imu.newest_piece(t_done) if t_ns == imu.latest_t_ns else None
+            if piece is not None:  # one sample since the last output (the usual case)
+                pim.integrateMeasurement(*piece)
+            else:
+                for f, w, dt in imu.segment(t_done, t_ns):
+                    pim.integrateMeasurement(f, w, dt)
             self._out = (node, v, pim, t_ns)
         nav = pim.predict(v.navstate(), v.bias)
         cov = self.graph.newest_cov if self.graph is not None else None
@@ -849,7 +1028,7 @@ class NavigationFilter:
             return
         node = self.timeline.start(t0)
         imu.trim_before(t0)
-        self.graph = SmootherGraph(o, self.imu_noise, self.gravity_mps2, t0)
+        self.graph = SmootherGraph(o, self.imu_noise, self.gravity_mps2, t0, len(self.cameras))
         self.graph.add_node(node, value)
         self.graph.add_prior(node, value, cov)
         self.graph.newest_cov = cov
@@ -871,7 +1050,9 @@ class NavigationFilter:
                               np.array([[self.options.baro_bias_prior_m ** 2]]),
                               np.diag(self.options.gnss_bias_sigma_m ** 2),
                               np.diag([self.options.ils_bias_sigma_loc_ddm ** 2,
-                                       self.options.ils_bias_sigma_gs_ddm ** 2]))
+                                       self.options.ils_bias_sigma_gs_ddm ** 2]),
+                              {j: self.options.vision_bias_fraction ** 2 * np.eye(6)
+                               for j in self._camera_index.values()})
 
     def _body_pose(self, rec: VisionFix) -> gtsam.Pose3:
         R_BtoC, p_CinB = self._mounts[rec.camera]

@@ -15,7 +15,12 @@ Factors between consecutive nodes a -> b (one :class:`fusion.timeline.Interval`)
   correlated error ``G(k)`` (Vector3, N), a Gauss-Markov process of std sigma and correlation
   time tau as a random walk ``g_b = g_a + w, w ~ N(0, 2 sigma^2 (t_b - t_a) / tau)``;
 * with ``FusionOptions.ils_bias`` (and predicted ILS attachment), the same for the localizer and
-  glide-slope beam errors ``L(k)``, ``E(k)`` (Vector1, DDM).
+  glide-slope beam errors ``L(k)``, ``E(k)`` (Vector1, DDM);
+* with ``FusionOptions.vision_bias`` (and predicted vision attachment), per camera ``j`` the
+  detector's slowly varying error ``W(k, j)`` (Vector6, in units of the fix's own standard
+  deviations: the fix model is ``h(X) + L w``, ``L L^T`` the fix covariance), a Gauss-Markov
+  process of std ``rho`` (``vision_bias_fraction``) and time constant tau as a random walk
+  ``w_b = w_a + n, n ~ N(0, 2 rho^2 (t_b - t_a) / tau I)``.
 
 so every inserted value has a factor. Measurement factors come from ``fusion.factors``; the
 predicted scalar measurements (``fusion.predicted.PredictedTerm``) queued for one update are
@@ -24,6 +29,16 @@ system, one Python callback per anchor instead of one per measurement).
 
 After an update the estimate is read per key (``calculateEstimate<T>(key)``) and cached until
 the next update: the whole window's ``calculateEstimate()`` is never needed.
+
+**Linearise once** (``FusionOptions.linearize_once``). Every marginalisation of GTSAM's
+fixed-lag smoother re-eliminates the whole window, which is ISAM2's batch step
+(``recalculateBatch``: more than 65 % of the variables affected), and the batch step
+re-linearises *every* factor, cached or not: with Python ``CustomFactor``s that was ~60 Python
+callbacks and 10-20 ms per marginalising update. Once the newest marginal is tight
+(:attr:`SmootherGraph.converged`), each Python measurement factor (not the robust ones) is
+linearised once at the current estimate and enters as a C++ ``LinearContainerFactor``
+(:meth:`SmootherGraph.linearized`), the first-order model ``A (x - x0) + b`` in the tangent
+space at ``x0``.
 
 The smoother is ``gtsam.IncrementalFixedLagSmoother`` (ISAM2 inside; in the installed GTSAM 4.3
 wheel it lives in ``gtsam`` itself, not ``gtsam_unstable``). Known failure modes of GTSAM's
@@ -37,7 +52,9 @@ fixed-lag smoothers are kept away by construction:
 * removal never leaves a key without factors (a split removes one interval and adds two);
 * the linear systems are solved by QR: Cholesky squares the condition number of the IMU
   information (integration noise 1e-8 against metre-level priors) and reports an
-  "indeterminate linear system".
+  "indeterminate linear system";
+* factor slots are reused (``findUnusedFactorSlots``): otherwise GTSAM's factor vector keeps
+  a null slot per removed or marginalised factor and grows with the length of the run.
 
 Any exception from GTSAM is caught by the caller (:class:`fusion.filter.NavigationFilter`),
 which re-initialises the smoother with priors from the last good estimate (:meth:`restart`).
@@ -46,6 +63,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 import gtsam
@@ -82,6 +100,15 @@ def L(i: int) -> int:
 
 def E(i: int) -> int:
     return gtsam.symbol("e", i)
+
+
+#: most cameras with a vision-error state (``W`` keys interleave node and camera numbers)
+MAX_BIAS_CAMERAS = 16
+
+
+def W(i: int, j: int = 0) -> int:
+    """Key of the vision-error state of camera number ``j`` at node ``i``."""
+    return gtsam.symbol("w", i * MAX_BIAS_CAMERAS + j)
 
 
 def C(j: int) -> int:
@@ -148,6 +175,8 @@ class NodeValue:
     zb: float
     gb: np.ndarray = field(default_factory=lambda: np.zeros(3))  # GNSS bias, m (N)
     ilsb: np.ndarray = field(default_factory=lambda: np.zeros(2))  # ILS (loc, gs) bias, DDM
+    #: vision-error state per camera number (whitened units, see the module docstring)
+    wb: dict[int, np.ndarray] = field(default_factory=dict)
 
     def navstate(self) -> gtsam.NavState:
         return gtsam.NavState(self.pose, self.vel)
@@ -164,6 +193,7 @@ class NodeCovariance:
     zb: np.ndarray
     gb: np.ndarray = field(default_factory=lambda: np.eye(3))
     ilsb: np.ndarray = field(default_factory=lambda: np.eye(2))
+    wb: dict[int, np.ndarray] = field(default_factory=dict)  # 6x6 per camera number
 
 
 @dataclass
@@ -209,7 +239,7 @@ def imu_params(noise: ImuNoise, gravity_mps2: float) -> gtsam.PreintegrationComb
 def relinearize_thresholds(scale: float) -> gtsam.ISAM2ThresholdMap:
     """Per-variable ISAM2 relinearisation thresholds, ``scale`` times: pose 0.02 rad / 1 m,
     velocity 0.5 m/s, accelerometer bias 0.05 m/s^2, gyro bias 0.005 rad/s, baro bias 1 m, GNSS
-    bias 0.5 m, camera mount correction 0.02 rad / 0.1 m.
+    bias 0.5 m, camera mount correction 0.02 rad / 0.1 m, vision error 0.5 (its own sigmas).
     (A variable whose update stays below its threshold keeps its linearisation point; its
     delta still applies to the estimate.)"""
     m = gtsam.ISAM2ThresholdMap()
@@ -221,6 +251,7 @@ def relinearize_thresholds(scale: float) -> gtsam.ISAM2ThresholdMap:
     m.insert(("l", scale * np.array([1e-3])))
     m.insert(("e", scale * np.array([1e-3])))
     m.insert(("c", scale * np.array([0.02] * 3 + [0.1] * 3)))
+    m.insert(("w", scale * np.array([0.5] * 6)))
     return m
 
 
@@ -232,11 +263,16 @@ class SmootherGraph:
         imu_noise: resolved IMU noise.
         gravity_mps2: gravity magnitude (N frame, down).
         t0_ns: time origin of the smoother's float timestamps (seconds since ``t0_ns``).
+        n_cameras: cameras with a vision-error state ``W(k, j)``, ``j < n_cameras``
+            (``FusionOptions.vision_bias_states``; at most :data:`MAX_BIAS_CAMERAS`).
     """
 
     def __init__(self, options: FusionOptions, imu_noise: ImuNoise, gravity_mps2: float,
-                 t0_ns: int) -> None:
+                 t0_ns: int, n_cameras: int = 0) -> None:
         self.options = options
+        self.bias_cameras = tuple(range(n_cameras)) if options.vision_bias_states else ()
+        if len(self.bias_cameras) > MAX_BIAS_CAMERAS:
+            raise ValueError(f"vision_bias: at most {MAX_BIAS_CAMERAS} cameras, got {n_cameras}")
         self.params = imu_params(imu_noise, gravity_mps2)
         self.t0_ns = int(t0_ns)
         self.batch = _Batch()
@@ -248,7 +284,7 @@ class SmootherGraph:
         self.newest_committed: Node | None = None
         self.newest_cov: NodeCovariance | None = None
         self._cov_t_ns: int | None = None
-        self.update_times_s: list[float] = []
+        self.update_times_s: deque[float] = deque(maxlen=10_000)  # the latest updates' wall time
         self.removed_factors = 0  # factor slots removed by interval splits (diagnostics)
         #: camera mount corrections: camera number -> (value, prior covariance); always stamped
         #: with the newest time so GTSAM never marginalises them
@@ -266,6 +302,10 @@ class SmootherGraph:
         p.relinearizeSkip = 10
         p.enablePartialRelinearizationCheck = True
         p.setFactorization("QR")
+        # reuse the slots of removed and marginalised factors: GTSAM's factor vector (and the
+        # cached linear factors) stay as long as the window instead of growing with the run
+        # (measured over 3 min: 166 slots instead of 9 160, no update-time difference)
+        p.findUnusedFactorSlots = True
         self.smoother = gtsam.IncrementalFixedLagSmoother(self.options.smoother_lag_s, p)
 
     # -- time ------------------------------------------------------------------------------
@@ -282,10 +322,13 @@ class SmootherGraph:
     # -- values ----------------------------------------------------------------------------
     def value(self, node: Node) -> NodeValue:
         """Current estimate of a node (pending guess if not committed)."""
-        v = self.batch.values.get(node.index)
+        return self.value_at(node.index)
+
+    def value_at(self, i: int) -> NodeValue:
+        """:meth:`value` of the node with index ``i``."""
+        v = self.batch.values.get(i)
         if v is not None:
             return v
-        i = node.index
         v = self._est.get(i)
         if v is not None:
             return v
@@ -301,7 +344,8 @@ class SmootherGraph:
         v = NodeValue(s.calculateEstimatePose3(X(i)),
                       np.asarray(s.calculateEstimateVector(V(i)), float),
                       s.calculateEstimateConstantBias(B(i)),
-                      float(s.calculateEstimateVector(Z(i))[0]), gb, ilsb)
+                      float(s.calculateEstimateVector(Z(i))[0]), gb, ilsb,
+                      {j: np.asarray(s.calculateEstimateVector(W(i, j)), float) for j in self.bias_cameras})
         self._est[i] = v
         return v
 
@@ -319,10 +363,13 @@ class SmootherGraph:
         pim = self.preintegrate(timeline, left.t_ns, t_ns, lv.bias)
         nav = pim.predict(lv.navstate(), lv.bias)
         return NodeValue(nav.pose(), np.asarray(nav.velocity(), float), lv.bias, lv.zb, lv.gb,
-                         lv.ilsb)
+                         lv.ilsb, dict(lv.wb))
 
     # -- batch -----------------------------------------------------------------------------
     def add_node(self, node: Node, value: NodeValue) -> None:
+        for j in self.bias_cameras:
+            if j not in value.wb:
+                value.wb[j] = np.zeros(6)
         self.batch.nodes[node.index] = node
         self.batch.values[node.index] = value
 
@@ -349,6 +396,11 @@ class SmootherGraph:
             self.batch.priors += [
                 gtsam.PriorFactorVector(L(i), value.ilsb[:1], N(cov.ilsb[:1, :1])),
                 gtsam.PriorFactorVector(E(i), value.ilsb[1:], N(cov.ilsb[1:, 1:]))]
+        rho2 = self.options.vision_bias_fraction ** 2
+        for j in self.bias_cameras:
+            self.batch.priors.append(gtsam.PriorFactorVector(
+                W(i, j), np.asarray(value.wb.get(j, np.zeros(6)), float),
+                N(cov.wb.get(j, rho2 * np.eye(6)))))
 
     def ensure_correction(self, j: int, prior_cov: np.ndarray) -> None:
         """Add the mount-correction state of camera ``j`` (identity, prior ``prior_cov``)."""
@@ -384,6 +436,62 @@ class SmootherGraph:
         self.batch.predicted.clear()
         return tags
 
+    @property
+    def converged(self) -> bool:
+        """The newest marginal is tight enough to linearise measurements once
+        (``FusionOptions.linearize_once``)."""
+        cov = self.newest_cov
+        if cov is None or not self.options.linearize_once:
+            return False
+        o = self.options
+        d = np.diag(cov.pose)
+        return bool(np.all(d[:3] <= math.radians(o.linearize_once_rotation_sigma_deg) ** 2)
+                    and np.all(d[3:] <= o.linearize_once_position_sigma_m ** 2))
+
+    def _key_value(self, key: int, values: gtsam.Values) -> None:
+        """Insert the current estimate of ``key`` into ``values``."""
+        sym = gtsam.Symbol(key)
+        c, n = chr(sym.chr()), sym.index()
+        if c == "c":
+            values.insert(key, self.correction(n))
+            return
+        if c == "w":
+            values.insert(key, np.asarray(self.value_at(n // MAX_BIAS_CAMERAS).wb[n % MAX_BIAS_CAMERAS], float))
+            return
+        v = self.value_at(n)
+        if c == "x":
+            values.insert(key, v.pose)
+        elif c == "v":
+            values.insert(key, np.asarray(v.vel, float))
+        elif c == "b":
+            values.insert(key, v.bias)
+        elif c == "z":
+            values.insert(key, np.array([v.zb]))
+        elif c == "g":
+            values.insert(key, np.asarray(v.gb, float))
+        elif c == "l":
+            values.insert(key, np.asarray(v.ilsb[:1], float))
+        elif c == "e":
+            values.insert(key, np.asarray(v.ilsb[1:], float))
+        else:
+            raise ValueError(f"no estimate for key {sym.string()}")
+
+    def linearized(self, factor: gtsam.NonlinearFactor) -> gtsam.NonlinearFactor:
+        """``factor`` linearised once at the current estimate, as a C++
+        ``LinearContainerFactor`` (``e(x) = A (x - x0) + b`` in the tangent space at ``x0``): no
+        Python callback in any later relinearisation or marginalisation."""
+        values = gtsam.Values()
+        for key in factor.keys():
+            self._key_value(key, values)
+        return gtsam.LinearContainerFactor(factor.linearize(values), values)
+
+    def _measurement_factor(self, factor: gtsam.NonlinearFactor, freeze: bool) -> gtsam.NonlinearFactor:
+        if freeze and isinstance(factor, gtsam.CustomFactor):
+            noise = factor.noiseModel()
+            if not isinstance(noise, gtsam.noiseModel.Robust):  # robust weights stay iterated
+                return self.linearized(factor)
+        return factor
+
     # -- commit ----------------------------------------------------------------------------
     def commit(self, timeline: Timeline) -> list[tuple[Node, NodeValue, tuple[np.ndarray, np.ndarray] | None]]:
         """Send the batch to the smoother. Returns the nodes this update marginalises (removed
@@ -403,7 +511,9 @@ class SmootherGraph:
         stamps: dict[int, float] = {}
         with_g = self.options.gnss_bias
         with_ils = self.options.ils_bias_states
-        per_iv = 2 + int(with_g) + 2 * int(with_ils)
+        cams = self.bias_cameras
+        per_iv = 2 + int(with_g) + 2 * int(with_ils) + len(cams)
+        w_rate = self.options.vision_bias_fraction * np.sqrt(2.0 / self.options.vision_bias_tau_s)
         g_rate = self.options.gnss_bias_sigma_m * np.sqrt(2.0 / self.options.gnss_bias_tau_s)
         o = self.options
         l_rate = np.array([o.ils_bias_sigma_loc_ddm, o.ils_bias_sigma_gs_ddm]) * np.sqrt(2.0 / o.ils_bias_tau_s)
@@ -422,6 +532,9 @@ class SmootherGraph:
                 values.insert(E(i), np.asarray(v.ilsb[1:], float))
                 stamps[L(i)] = s
                 stamps[E(i)] = s
+            for j in cams:
+                values.insert(W(i, j), np.asarray(v.wb[j], float))
+                stamps[W(i, j)] = s
         for f in b.priors:
             graph.add(f)
         for j in sorted(self._new_corrections):
@@ -452,13 +565,18 @@ class SmootherGraph:
                     graph.add(gtsam.BetweenFactorVector(
                         key(a.index), key(c.index), np.zeros(1),
                         gtsam.noiseModel.Isotropic.Sigma(1, max(rate * np.sqrt(dt), 1e-12))))
+            for j in cams:
+                graph.add(gtsam.BetweenFactorVector(
+                    W(a.index, j), W(c.index, j), np.zeros(6),
+                    gtsam.noiseModel.Isotropic.Sigma(6, max(w_rate * np.sqrt(dt), 1e-9))))
+        freeze = self.converged
         for f, _ in b.factors:
-            graph.add(f)
+            graph.add(self._measurement_factor(f, freeze))
         groups: dict[int, list[PredictedTerm]] = {}
         for term, _ in b.predicted:
             groups.setdefault(term.x_key, []).append(term)
         for terms in groups.values():
-            graph.add(predicted_group_factor(terms))
+            graph.add(self._measurement_factor(predicted_group_factor(terms), freeze))
         newest = timeline.newest
         cutoff = self.marginalisation_cutoff_s(newest)
         leaving = []
@@ -505,7 +623,8 @@ class SmootherGraph:
         ilsb = (np.diag([s.marginalCovariance(L(i))[0, 0], s.marginalCovariance(E(i))[0, 0]])
                 if self.options.ils_bias_states else np.eye(2))
         return NodeCovariance(s.marginalCovariance(X(i)), s.marginalCovariance(V(i)),
-                              s.marginalCovariance(B(i)), s.marginalCovariance(Z(i)), gb, ilsb)
+                              s.marginalCovariance(B(i)), s.marginalCovariance(Z(i)), gb, ilsb,
+                              {j: s.marginalCovariance(W(i, j)) for j in self.bias_cameras})
 
     def wants_covariance(self, node: Node) -> bool:
         """Whether a leaving node's marginals are published (see ``smoothed_covariance_period_s``)."""

@@ -155,8 +155,16 @@ class FusionOptions:
         gnss, gnss_velocity, baro, ils, vision: :class:`SensorFusion` per aiding source.
         baro_attachment, ils_attachment: :class:`Attachment` of the high-rate scalar sensors
             (``predict`` keeps the window at ~20 nodes/s instead of ~55; ``split`` is exact too
-            but several times slower). GNSS and vision always split (they are few and their
-            nodes also carry the exposures).
+            but several times slower).
+        gnss_attachment, vision_attachment: the same for GNSS (position and velocity) and vision
+            fixes: ``predict`` (GNSS default) writes the fix on its grid anchor, ``split``
+            (vision default) gives every fix a node of its own. Predicted vision made the
+            lateral p95 within 300 m of ``septfonds-gnss-loss`` 8-30 mm worse (0.039 / 0.059 /
+            0.171 m against 0.031 / 0.050 / 0.141 m per bin; ``docs/fusion.md``), so vision
+            splits by default. With ``camera_extrinsic_correction`` vision always splits.
+        exposure_nodes: every camera exposure announcement makes a node (split vision only),
+            so the late fix finds its node; without (default) the fix splits the interval
+            itself when it arrives: the same node, made only for frames that have a fix.
         gnss_bias: model the receiver's slowly varying position error as a state per node
             (``G(k)``, Vector3 in N, first-order Gauss-Markov as a random walk
             ``g_b = g_a + w, w ~ N(0, 2 sigma^2 (t_b - t_a) / tau)``); the fix's reported variance
@@ -171,6 +179,16 @@ class FusionOptions:
             ``ils_attachment = predict``.
         ils_bias_sigma_loc_ddm, ils_bias_sigma_gs_ddm: 1-sigma of those errors, DDM.
         ils_bias_tau_s: their correlation time, s.
+        vision_bias: model the detector's slowly varying error (bar heights and corners
+            sub-pixel, correlated over seconds) as a state per node and camera (``W(k, j)``,
+            ``fusion.graph``): with ``L L^T = P`` the fix's covariance, the fix model is
+            ``h(X) + L w`` and the white part ``(1 - rho^2) P``; ``w`` is Gauss-Markov of std
+            ``rho`` per component (dimensionless: the fix's own sigmas) as a random walk
+            ``w_b = w_a + n, n ~ N(0, 2 rho^2 (t_b - t_a) / tau I)``. Needs
+            ``vision_attachment = predict``.
+        vision_bias_fraction: ``rho``, the correlated share of the fix's standard deviation
+            (``rho^2`` of its variance), in (0, 1).
+        vision_bias_tau_s: its correlation time, s.
         camera_extrinsic_correction: estimate a correction ``dT`` of each camera's mount as a
             state (``C(j)``, Pose3, right perturbation: ``T_CtoB' = T_CtoB dT``, prior identity),
             kept in the window for the whole run; pose coupling only.
@@ -193,6 +211,15 @@ class FusionOptions:
             11-12 ms against 17-20 ms, same total); 0.2 s costs more in total.
         covariance_period_s: how often the marginal covariance of the newest node (used by the
             gates) is recomputed, s.
+        linearize_once: once the newest marginal is within ``linearize_once_rotation_sigma_deg``
+            (each attitude axis) and ``linearize_once_position_sigma_m`` (each axis), every
+            Python measurement factor (not the robust ones) is linearised once at the estimate
+            and enters GTSAM as a C++ ``LinearContainerFactor`` (``fusion.graph``): fixed-lag
+            marginalisation re-linearises the whole window, and the Python callbacks were most
+            of its cost. At that point the linearisation error is second order in errors of
+            ~1 deg / 1 m (below 1e-3 m in every model of ``fusion.factors``); marginalisation
+            fixes the linearisation of every factor anyway once its node leaves the window.
+        linearize_once_rotation_sigma_deg, linearize_once_position_sigma_m: those thresholds.
         smoothed_covariance_period_s: compute the marginal pose/velocity covariances of the grid
             nodes on multiples of this period as they leave the window (for NEES; ~1 ms per
             node); 0 switches it off.
@@ -212,6 +239,9 @@ class FusionOptions:
     vision: SensorFusion = field(default_factory=SensorFusion)
     baro_attachment: Attachment = Attachment.PREDICT
     ils_attachment: Attachment = Attachment.PREDICT
+    gnss_attachment: Attachment = Attachment.PREDICT
+    vision_attachment: Attachment = Attachment.SPLIT
+    exposure_nodes: bool = False
     gnss_bias: bool = True
     gnss_bias_sigma_h_m: float = 0.5
     gnss_bias_sigma_v_m: float = 0.8
@@ -220,6 +250,9 @@ class FusionOptions:
     ils_bias_sigma_loc_ddm: float = 0.001
     ils_bias_sigma_gs_ddm: float = 0.0015
     ils_bias_tau_s: float = 30.0
+    vision_bias: bool = False
+    vision_bias_fraction: float = 0.7
+    vision_bias_tau_s: float = 10.0
     camera_extrinsic_correction: bool = False
     extrinsic_rotation_sigma_deg: float = 1.0
     extrinsic_translation_sigma_m: float = 0.05
@@ -236,6 +269,9 @@ class FusionOptions:
     marginalise_every_s: float = 0.5
     covariance_period_s: float = 2.0
     smoothed_covariance_period_s: float = 1.0
+    linearize_once: bool = True
+    linearize_once_rotation_sigma_deg: float = 3.0
+    linearize_once_position_sigma_m: float = 5.0
 
     def __post_init__(self) -> None:
         if not 0.2 <= self.lag_s <= 60.0:
@@ -244,18 +280,20 @@ class FusionOptions:
             raise ValueError("node_spacing_s must be within [0.005 s, lag_s / 2]")
         if not 0.001 <= self.update_period_s <= self.lag_s / 4:
             raise ValueError("update_period_s must be within [0.001 s, lag_s / 4]")
+        if not 0.0 < self.vision_bias_fraction < 1.0:
+            raise ValueError("vision_bias_fraction must be within (0, 1)")
         if self.smoothed_covariance_period_s < 0:
             raise ValueError("smoothed_covariance_period_s must be >= 0")
         if not 1 <= self.max_pending <= 1_000_000:
             raise ValueError("max_pending must be within [1, 1e6]")
         for name in ("max_ahead_s", "max_imu_gap_s", "baro_sigma_m", "gnss_bias_sigma_h_m",
-                     "gnss_bias_sigma_v_m", "gnss_bias_tau_s", "ils_bias_sigma_loc_ddm",
+                     "gnss_bias_sigma_v_m", "gnss_bias_tau_s", "vision_bias_tau_s", "ils_bias_sigma_loc_ddm",
                      "ils_bias_sigma_gs_ddm", "ils_bias_tau_s", "extrinsic_rotation_sigma_deg",
                      "extrinsic_translation_sigma_m", "baro_bias_prior_m",
                      "baro_bias_rw_m", "loc_sigma_ddm", "gs_sigma_ddm", "init_tilt_sigma_deg",
                      "init_yaw_sigma_deg", "init_velocity_sigma_mps", "relinearize_threshold",
-                     "marginalise_every_s",
-                     "covariance_period_s"):
+                     "marginalise_every_s", "linearize_once_rotation_sigma_deg",
+                     "linearize_once_position_sigma_m", "covariance_period_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0")
 
@@ -269,6 +307,19 @@ class FusionOptions:
     def ils_bias_states(self) -> bool:
         """ILS beam-error states are in the graph (``ils_bias`` with predicted attachment)."""
         return self.ils_bias and self.ils_attachment is Attachment.PREDICT
+
+    @property
+    def vision_predicted(self) -> bool:
+        """Vision fixes attach to their grid anchor (``vision_attachment = predict`` without
+        ``camera_extrinsic_correction``); camera exposures then make no node."""
+        return (self.vision_attachment is Attachment.PREDICT
+                and not (self.camera_extrinsic_correction
+                         and self.vision_coupling is VisionCoupling.POSE))
+
+    @property
+    def vision_bias_states(self) -> bool:
+        """Vision-error states are in the graph (``vision_bias`` with predicted vision)."""
+        return self.vision_bias and self.vision_predicted
 
     @property
     def lag_ns(self) -> int:
@@ -335,6 +386,9 @@ class _Fusion(config.Schema):
     vision: _Sensor = _Sensor()
     baro_attachment: Literal["split", "predict"] = "predict"
     ils_attachment: Literal["split", "predict"] = "predict"
+    gnss_attachment: Literal["split", "predict"] = "predict"
+    vision_attachment: Literal["split", "predict"] = "split"
+    exposure_nodes: bool = False
     gnss_bias: bool = True
     gnss_bias_sigma_h_m: float = pydantic.Field(0.5, gt=0, le=1000, allow_inf_nan=False)
     gnss_bias_sigma_v_m: float = pydantic.Field(0.8, gt=0, le=1000, allow_inf_nan=False)
@@ -343,6 +397,9 @@ class _Fusion(config.Schema):
     ils_bias_sigma_loc_ddm: float = pydantic.Field(0.001, gt=0, le=1, allow_inf_nan=False)
     ils_bias_sigma_gs_ddm: float = pydantic.Field(0.0015, gt=0, le=1, allow_inf_nan=False)
     ils_bias_tau_s: float = pydantic.Field(30.0, gt=0, le=1e6, allow_inf_nan=False)
+    vision_bias: bool = False
+    vision_bias_fraction: float = pydantic.Field(0.7, gt=0, lt=1, allow_inf_nan=False)
+    vision_bias_tau_s: float = pydantic.Field(10.0, gt=0, le=1e6, allow_inf_nan=False)
     camera_extrinsic_correction: bool = False
     extrinsic_rotation_sigma_deg: float = pydantic.Field(1.0, gt=0, le=90, allow_inf_nan=False)
     extrinsic_translation_sigma_m: float = pydantic.Field(0.05, gt=0, le=10, allow_inf_nan=False)
@@ -359,6 +416,9 @@ class _Fusion(config.Schema):
     marginalise_every_s: float = pydantic.Field(0.5, gt=0, le=60, allow_inf_nan=False)
     covariance_period_s: float = pydantic.Field(2.0, gt=0, le=3600, allow_inf_nan=False)
     smoothed_covariance_period_s: float = pydantic.Field(1.0, ge=0, le=3600, allow_inf_nan=False)
+    linearize_once: bool = True
+    linearize_once_rotation_sigma_deg: float = pydantic.Field(3.0, gt=0, le=180, allow_inf_nan=False)
+    linearize_once_position_sigma_m: float = pydantic.Field(5.0, gt=0, le=1e4, allow_inf_nan=False)
 
 
 def _sensor(s: _Sensor) -> SensorFusion:
@@ -381,10 +441,14 @@ def load_fusion_options(path: str | Path) -> FusionOptions:
             gnss=_sensor(s.gnss), gnss_velocity=_sensor(s.gnss_velocity), baro=_sensor(s.baro),
             ils=_sensor(s.ils), vision=_sensor(s.vision),
             baro_attachment=Attachment(s.baro_attachment), ils_attachment=Attachment(s.ils_attachment),
+            gnss_attachment=Attachment(s.gnss_attachment),
+            vision_attachment=Attachment(s.vision_attachment), exposure_nodes=s.exposure_nodes,
             gnss_bias=s.gnss_bias, gnss_bias_sigma_h_m=s.gnss_bias_sigma_h_m,
             gnss_bias_sigma_v_m=s.gnss_bias_sigma_v_m, gnss_bias_tau_s=s.gnss_bias_tau_s,
             ils_bias=s.ils_bias, ils_bias_sigma_loc_ddm=s.ils_bias_sigma_loc_ddm,
             ils_bias_sigma_gs_ddm=s.ils_bias_sigma_gs_ddm, ils_bias_tau_s=s.ils_bias_tau_s,
+            vision_bias=s.vision_bias, vision_bias_fraction=s.vision_bias_fraction,
+            vision_bias_tau_s=s.vision_bias_tau_s,
             camera_extrinsic_correction=s.camera_extrinsic_correction,
             extrinsic_rotation_sigma_deg=s.extrinsic_rotation_sigma_deg,
             extrinsic_translation_sigma_m=s.extrinsic_translation_sigma_m,
@@ -396,6 +460,9 @@ def load_fusion_options(path: str | Path) -> FusionOptions:
             relinearize_threshold=s.relinearize_threshold, marginalise_every_s=s.marginalise_every_s,
             covariance_period_s=s.covariance_period_s,
             smoothed_covariance_period_s=s.smoothed_covariance_period_s,
+            linearize_once=s.linearize_once,
+            linearize_once_rotation_sigma_deg=s.linearize_once_rotation_sigma_deg,
+            linearize_once_position_sigma_m=s.linearize_once_position_sigma_m,
         )
     except ValueError as exc:  # cross-field checks (node spacing vs lag, ...)
         text = str(exc)

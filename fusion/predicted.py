@@ -13,11 +13,18 @@ estimate ``b_hat`` of the anchor)::
     p_m = p_a + v_a tau + g tau^2 / 2 + R_a (dp - tau^2 / 2 (b_acc - b_hat_acc))
 
 and the sensor's measurement model ``h(R_m, p_m, ...)`` (``fusion.factors``) is evaluated there.
+Models that also need the velocity at ``t_m`` (GNSS velocity; :data:`NavModel`) get
+
+    v_m = v_a + g tau + R_a (dv - tau (b_acc - b_hat_acc))         dv = Delta v_am
 Jacobians of the predicted pose (right perturbation ``[dtheta, dt]`` of both poses, with
 ``d = dp - tau^2 / 2 (b_acc - b_hat_acc)``)::
 
     dtheta_m = dR^T dtheta_a
     dt_m     = dR^T (dt_a - skew(d) dtheta_a) + tau R_m^T dv_a - tau^2 / 2 dR^T db_acc
+
+and, with ``u = dv - tau (b_acc - b_hat_acc)``::
+
+    dv_m = dv_a - R_a skew(u) dtheta_a - tau R_a db_acc
 
 The gyro-bias sensitivity of ``dR`` (about ``tau * db_gyro``) and the IMU noise over ``tau``
 (at most one node spacing, 0.2 s by default: micrometres for the grades in
@@ -26,7 +33,7 @@ The gyro-bias sensitivity of ``dR`` (about ``tau * db_gyro``) and the IMU noise 
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
@@ -35,6 +42,12 @@ from datasets.frames import F64, skew
 
 #: ``model(R_BtoN, p_BinN_m, b_baro_m) -> (h (k,), J_h_X (k, 6), J_h_Z (k, 1) | None)``
 PoseModel = Callable[[F64, F64, float], tuple[F64, F64, F64 | None]]
+#: ``model(R_BtoN, p_BinN_m, v_BinN_mps, s) -> (h (k,), J_h_X (k, 6), J_h_V (k, 3) | None,
+#: J_h_S (k, m) | None)`` with ``s`` the value of an additive sensor-error state (or ``None``)
+NavModel = Callable[[F64, F64, F64, "F64 | None"], tuple[F64, F64, "F64 | None", "F64 | None"]]
+
+_ZERO3 = np.zeros(3)
+_ZERO3.flags.writeable = False
 
 
 @dataclass(frozen=True)
@@ -47,6 +60,7 @@ class ImuOffset:
         tau_s: ``t_m - t_a``, s.
         g_inN_mps2: gravity in N, m/s^2.
         b_acc_hat_mps2: accelerometer bias the increment was integrated with.
+        dv_mps: ``Delta v_am`` in the anchor's body frame, m/s.
     """
 
     dR: F64
@@ -54,12 +68,14 @@ class ImuOffset:
     tau_s: float
     g_inN_mps2: F64
     b_acc_hat_mps2: F64
+    dv_mps: F64 = field(default_factory=lambda: _ZERO3)
 
     @classmethod
     def from_pim(cls, pim: gtsam.PreintegratedImuMeasurements | gtsam.PreintegratedCombinedMeasurements,
                  g_inN_mps2: F64) -> "ImuOffset":
         return cls(pim.deltaRij().matrix(), np.asarray(pim.deltaPij(), float), float(pim.deltaTij()),
-                   np.asarray(g_inN_mps2, float), np.asarray(pim.biasHat().accelerometer(), float))
+                   np.asarray(g_inN_mps2, float), np.asarray(pim.biasHat().accelerometer(), float),
+                   np.asarray(pim.deltaVij(), float))
 
     def predict(self, R_a: F64, p_a: F64, v_a: F64, b_acc: F64) -> tuple[F64, F64, F64, F64, F64]:
         """``(R_m, p_m, J_Xm_Xa (6, 6), J_Xm_Va (6, 3), J_Xm_Ba (6, 6))``."""
@@ -107,6 +123,64 @@ def predicted_model(offset: ImuOffset, model: PoseModel, R_a: F64, p_a: F64, v_a
     return np.atleast_1d(np.asarray(h, float)), jac
 
 
+def predicted_nav_model(offset: ImuOffset, model: NavModel, R_a: F64, p_a: F64, v_a: F64,
+                        b_acc: F64, s: F64 | None) -> tuple[F64, dict[str, F64]]:
+    """``(h, {"x": J, "v": J, "b": J[, "s": J]})`` of a :data:`NavModel` (pose and velocity
+    at the capture time) through the IMU increment (module docstring): the pose part of the chain
+    rule is :func:`predicted_model`'s; the velocity part adds
+    ``J_x,theta -= J_h,v R_a skew(u)``, ``J_v += J_h,v``, ``J_b,acc -= tau J_h,v R_a``."""
+    tau = offset.tau_s
+    db = np.asarray(b_acc, float) - offset.b_acc_hat_mps2
+    d = offset.dp_m - (0.5 * tau * tau) * db
+    u = offset.dv_mps - tau * db
+    R_m = R_a @ offset.dR
+    p_m = p_a + v_a * tau + (0.5 * tau * tau) * offset.g_inN_mps2 + R_a @ d
+    v_m = v_a + tau * offset.g_inN_mps2 + R_a @ u
+    h, J_h, J_hv, J_s = model(R_m, p_m, v_m, s)
+    dRt = offset.dR.T
+    A = J_h[:, 3:] @ dRt
+    k = J_h.shape[0]
+    jx = np.empty((k, 6))
+    jx[:, :3] = J_h[:, :3] @ dRt - A @ skew(d)
+    jx[:, 3:] = A
+    jb = np.zeros((k, 6))
+    jb[:, :3] = (-0.5 * tau * tau) * A
+    jv = tau * (J_h[:, 3:] @ R_m.T)
+    if J_hv is not None:
+        B = J_hv @ R_a
+        jx[:, :3] -= B @ skew(u)
+        jv = jv + J_hv
+        jb[:, :3] -= tau * B
+    jac = {"x": jx, "v": jv, "b": jb}
+    if J_s is not None:
+        jac["s"] = J_s
+    return np.atleast_1d(np.asarray(h, float)), jac
+
+
+def predicted_nav_factor(x_key: int, v_key: int, b_key: int, s_key: int | None, offset: ImuOffset,
+                         model: NavModel, z: F64, noise: gtsam.noiseModel.Base) -> gtsam.NonlinearFactor:
+    """``h(X_m, V_m(X_a, V_a, B_a)[, S_a]) - z`` (:func:`predicted_nav_model`) as a
+    ``gtsam.CustomFactor`` on the anchor's keys; ``s_key`` an additive sensor-error state."""
+    z = np.atleast_1d(np.asarray(z, float))
+    keys = [x_key, v_key, b_key] + ([s_key] if s_key is not None else [])
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
+        pose = values.atPose3(keys[0])
+        s = values.atVector(keys[3]) if s_key is not None else None
+        h, jac = predicted_nav_model(offset, model, pose.rotation().matrix(),
+                                     np.asarray(pose.translation()), values.atVector(keys[1]),
+                                     values.atConstantBias(keys[2]).accelerometer(), s)
+        if jacobians is not None:
+            jacobians[0] = jac["x"]
+            jacobians[1] = jac["v"]
+            jacobians[2] = jac["b"]
+            if s_key is not None:
+                jacobians[3] = jac["s"]
+        return h - z
+
+    return gtsam.CustomFactor(noise, keys, error)
+
+
 def predicted_factor(x_key: int, v_key: int, b_key: int, z_key: int | None, offset: ImuOffset,
                      model: PoseModel, z: F64, noise: gtsam.noiseModel.Base) -> gtsam.NonlinearFactor:
     """``h(X_m(X_a, V_a, B_a)[, Z_a]) - z`` as a ``gtsam.CustomFactor`` on the anchor's keys."""
@@ -134,7 +208,10 @@ def predicted_factor(x_key: int, v_key: int, b_key: int, z_key: int | None, offs
 class PredictedTerm:
     """One scalar predicted measurement ``h(X_m(X_a, V_a, B_a)[, K]) - z`` on an anchor, before
     it becomes a factor: :meth:`factor` (alone) or :func:`predicted_group_factor` (stacked with
-    the other terms of the same anchor in one smoother update)."""
+    the other terms of the same anchor in one smoother update).
+
+    With ``nav`` the model is a :data:`NavModel` (vector measurements: GNSS, vision; never
+    stacked) and ``z_key`` its additive sensor-error state."""
 
     x_key: int
     v_key: int
@@ -144,14 +221,18 @@ class PredictedTerm:
     model: PoseModel
     z: F64
     noise: gtsam.noiseModel.Base
+    nav: bool = False
 
     @property
     def stackable(self) -> bool:
         """One row, plain Gaussian noise (no robust kernel): stacking is then exact."""
         n = self.noise
-        return n.dim() == 1 and not isinstance(n, gtsam.noiseModel.Robust)
+        return not self.nav and n.dim() == 1 and not isinstance(n, gtsam.noiseModel.Robust)
 
     def factor(self) -> gtsam.NonlinearFactor:
+        if self.nav:
+            return predicted_nav_factor(self.x_key, self.v_key, self.b_key, self.z_key,
+                                        self.offset, self.model, self.z, self.noise)
         return predicted_factor(self.x_key, self.v_key, self.b_key, self.z_key, self.offset,
                                 self.model, self.z, self.noise)
 
@@ -209,14 +290,18 @@ def predicted_group_factor(terms: list[PredictedTerm]) -> gtsam.NonlinearFactor:
                 Jz[k] = Jzk[0, 0]
         if jacobians is not None:
             Jt = Jh[:, 3:]
-            A = np.einsum("ki,kij->kj", Jt, dRt)                     # J_h,t dR^T
+            A = (Jt[:, None, :] @ dRt)[:, 0, :]                        # J_h,t dR^T
             jx = np.empty((n, 6))
-            jx[:, :3] = np.einsum("ki,kij->kj", Jh[:, :3], dRt) - np.cross(A, d)
+            # row k of -(A skew(d)) is the cross product A_k x d_k (np.cross is slow)
+            jx[:, :3] = (Jh[:, None, :3] @ dRt)[:, 0, :]
+            jx[:, 0] -= A[:, 1] * d[:, 2] - A[:, 2] * d[:, 1]
+            jx[:, 1] -= A[:, 2] * d[:, 0] - A[:, 0] * d[:, 2]
+            jx[:, 2] -= A[:, 0] * d[:, 1] - A[:, 1] * d[:, 0]
             jx[:, 3:] = A
             jb = np.zeros((n, 6))
             jb[:, :3] = -half_t2 * A
             jacobians[0] = jx
-            jacobians[1] = tau[:, None] * np.einsum("ki,kji->kj", Jt, R_m)
+            jacobians[1] = tau[:, None] * (R_m @ Jt[:, :, None])[:, :, 0]  # tau J_h,t R_m^T
             jacobians[2] = jb
             for j in range(len(extra)):
                 J = np.zeros((n, 1))

@@ -138,6 +138,15 @@ class ImuBuffer:
             i += 1
         return out
 
+    def newest_piece(self, t0_ns: int) -> tuple[np.ndarray, np.ndarray, float] | None:
+        """The piece covering ``[t0_ns, latest)`` when it lies inside the previous sample (the
+        common case of the output predictor advancing by one sample); ``None`` otherwise (use
+        :meth:`segment`)."""
+        t = self._t
+        if len(t) >= 2 and t[-2] <= t0_ns < t[-1]:
+            return self._f[-2], self._w[-2], (t[-1] - t0_ns) / NS
+        return None
+
     def trim_before(self, t_ns: int) -> None:
         """Drop samples that end before ``t_ns`` (keep the one holding at ``t_ns``)."""
         i = bisect.bisect_right(self._t, t_ns) - 1

@@ -16,6 +16,7 @@ from datasets.records import BaroSample, GnssFix, GnssFixType, ImuSample, Vision
 from datasets.scenario import load_scenario
 from datasets.simulator import simulate
 from fusion.filter import NavigationFilter
+from fusion.graph import V, X
 from fusion.options import FusionOptions, load_fusion_options
 from fusion.outputs import AidStatus, FilterEvent, SmoothedState, StateEstimate
 from fusion.predicted import ImuOffset, predicted_model
@@ -97,6 +98,25 @@ def test_timeline_mirrors_the_smoother_window(noiseless):
     assert len(f.timeline.imu) <= 200 * (f.options.smoother_lag_s + 0.2)
 
 
+def test_vision_bias_state_keeps_the_noiseless_run_exact():
+    """``vision_bias`` (with predicted vision): a state W(k, camera) on every node (in the
+    window like the others); on noiseless data it stays at zero and the estimate is still the
+    truth, also with the vision fixes attached through the IMU increment."""
+    from fusion.graph import W
+    from fusion.options import Attachment
+
+    res = simulate(_scenario(300.0, noise=False))
+    f, outs = _run(res, FusionOptions(vision_bias=True, vision_attachment=Attachment.PREDICT))
+    keys = set(f.graph.smoother.timestamps())
+    nodes = [n for n in f.timeline.nodes if n.committed]
+    assert {W(n.index, 0) for n in nodes} <= keys
+    dp, dth = _errors(outs, res, SmoothedState)
+    assert len(dp) > 40 and dp.max() < 0.01 and dth.max() < 0.01
+    assert f.counts["vision"]["fused"] > 50
+    w = [f.graph.value(n).wb[0] for n in nodes]
+    assert np.abs(w).max() < 0.05  # in units of the fixes' own sigmas
+
+
 def test_noiseless_outputs_are_consistent_records(noiseless):
     res, f, outs = noiseless
     states = [o for o in outs if isinstance(o, StateEstimate)]
@@ -134,14 +154,11 @@ def noisy_short():
     return _noisy_short()
 
 
-@settings(max_examples=3, deadline=None, phases=[Phase.explicit, Phase.generate])
-@given(seed=st.integers(0, 2**31 - 1))
-def test_shuffled_arrival_within_the_lag_gives_the_same_estimate(seed):
+def _shuffled_case(seed, options=FusionOptions(), reference=None):
     """Every measurement (after the first second, so that the initialisation is the same) is
-    delayed by up to 1.2 s more. Once all have arrived, the estimate of every node still in the
-    window and the current state agree. (Nodes that left the window earlier were published with
-    the information available then, which the delays reduce: they are not compared.)"""
-    res, ref_f, _ = _noisy_short()
+    delayed by up to 1.2 s more; returns (reference filter, shuffled filter, shuffled outputs,
+    largest position / attitude difference over the nodes still in the window)."""
+    res, ref_f, _ = _noisy_short() if reference is None else reference
     rng = np.random.default_rng(seed)
     t_start = res.records[0].t_ns + NS  # keep the start (and so the initialisation) as it was
 
@@ -157,15 +174,37 @@ def test_shuffled_arrival_within_the_lag_gives_the_same_estimate(seed):
     keyed.sort(key=lambda x: x[:3])
     shuffled = [r for *_, r in keyed]
     assert shuffled != res.records
-    f, outs = _run(res, records=shuffled)
+    f, outs = _run(res, options, records=shuffled)
     ref, got = _smoothed_by_t(ref_f.tail), _smoothed_by_t(f.tail)
-    assert len(ref) > 40
+    assert len(ref) >= 10  # the grid nodes of the window (more with split attachments)
     assert set(ref) == set(got)  # the same nodes: their times do not depend on arrival order
     dp = max(np.linalg.norm(ref[t].p_BinN_m - got[t].p_BinN_m) for t in ref)
     dth = max(np.degrees(np.linalg.norm(so3_log(
         R_from_quat_wxyz(ref[t].q_BtoN_wxyz).T @ R_from_quat_wxyz(got[t].q_BtoN_wxyz)))) for t in ref)
-    assert dp < 1e-3 and dth < 0.01, (dp, dth)
     assert not any(isinstance(o, AidStatus) and o.reason == "too_old" for o in outs)
+    return ref_f, f, outs, dp, dth
+
+
+@settings(max_examples=3, deadline=None, phases=[Phase.explicit, Phase.generate])
+@given(seed=st.integers(0, 2**31 - 1))
+def test_shuffled_arrival_within_the_lag_gives_the_same_estimate(seed):
+    """Once all delayed measurements have arrived, the estimate of every node still in the
+    window agrees with the in-order run. (Nodes that left the window earlier were published
+    with the information available then, which the delays reduce: they are not compared.)"""
+    _, _, _, dp, dth = _shuffled_case(seed)
+    assert dp < 1e-3 and dth < 0.01, (dp, dth)
+
+
+def test_shuffled_arrival_with_split_attachments_removes_and_splits_committed_intervals():
+    """With GNSS and vision on nodes of their own, late fixes split IMU intervals already in
+    GTSAM (factor removals); the estimate still agrees with the in-order run."""
+    from fusion.options import Attachment
+
+    opts = FusionOptions(gnss_attachment=Attachment.SPLIT, vision_attachment=Attachment.SPLIT)
+    res = _noisy_short()[0]
+    ref_f, ref_outs = _run(res, opts)
+    ref_f, f, _, dp, dth = _shuffled_case(11, opts, (res, ref_f, ref_outs))
+    assert dp < 1e-3 and dth < 0.01, (dp, dth)
     assert f.graph.removed_factors > 0  # late measurements split intervals already in GTSAM
     assert ref_f.graph.removed_factors < f.graph.removed_factors
 
@@ -315,6 +354,98 @@ def test_predicted_factor_state_and_jacobians():
     np.testing.assert_allclose(jac["b"], Jb, atol=1e-6)
 
 
+def test_predicted_nav_model_state_and_jacobians():
+    """Vector models that also read the velocity at the capture time (GNSS velocity) and an
+    additive sensor-error state: prediction exact at the bias estimate, chain rule against
+    finite differences, and the factor's Jacobians are the model's."""
+    from fusion.factors.gnss import gnss_position_model, gnss_velocity_model
+    from fusion.predicted import predicted_nav_factor, predicted_nav_model
+
+    params = gtsam.PreintegrationParams.MakeSharedD(9.81)
+    b_hat = gtsam.imuBias.ConstantBias(np.array([0.02, -0.01, 0.03]), np.array([1e-3, 0, -2e-3]))
+    pim = gtsam.PreintegratedImuMeasurements(params, b_hat)
+    for k in range(40):
+        pim.integrateMeasurement(np.array([0.5 + 0.01 * k, 0.2, -9.7]), np.array([0.02, -0.05, 0.1]), 0.005)
+    off = ImuOffset.from_pim(pim, np.array([0, 0, 9.81]))
+    R_a = gtsam.Rot3.RzRyRx(0.1, -0.05, 1.2).matrix()
+    p_a, v_a = np.array([10.0, -400.0, -30.0]), np.array([5.0, 24.0, 1.3])
+    lever, omega = np.array([0.3, -0.2, 0.5]), np.array([0.01, 0.03, -0.02])
+    nav = pim.predict(gtsam.NavState(gtsam.Rot3(R_a), p_a, v_a), b_hat)
+
+    def model(R, p, v, s):
+        hp, Jp = gnss_position_model(R, p, lever)
+        hv, Jvx, Jvv = gnss_velocity_model(R, v, omega, lever)
+        J_v = np.vstack([np.zeros((3, 3)), Jvv])
+        return np.append(hp + s, hv), np.vstack([Jp, Jvx]), J_v, np.vstack([np.eye(3), np.zeros((3, 3))])
+
+    h0, _ = predicted_nav_model(off, model, R_a, p_a, v_a, np.asarray(b_hat.accelerometer()), np.zeros(3))
+    np.testing.assert_allclose(h0[:3], nav.position() + nav.attitude().matrix() @ lever, atol=1e-9)
+    np.testing.assert_allclose(h0[3:], gnss_velocity_model(nav.attitude().matrix(), nav.velocity(), omega, lever)[0],
+                               atol=1e-9)
+    ba, s0 = np.asarray(b_hat.accelerometer()) + np.array([0.01, 0.02, -0.01]), np.array([0.3, -0.2, 0.1])
+    _, jac = predicted_nav_model(off, model, R_a, p_a, v_a, ba, s0)
+
+    def retract_pose(x, d):
+        R, p = x
+        return R @ gtsam.Rot3.Expmap(d[:3]).matrix(), p + R @ d[3:]
+
+    Jx = _fd(lambda x: predicted_nav_model(off, model, x[0], x[1], v_a, ba, s0)[0], (R_a, p_a), retract_pose, 6)
+    Jv = _fd(lambda v: predicted_nav_model(off, model, R_a, p_a, v, ba, s0)[0], v_a, lambda x, d: x + d, 3)
+    Jb = _fd(lambda b: predicted_nav_model(off, model, R_a, p_a, v_a, b[:3], s0)[0],
+             np.append(ba, np.zeros(3)), lambda x, d: x + d, 6)
+    Js = _fd(lambda s: predicted_nav_model(off, model, R_a, p_a, v_a, ba, s)[0], s0, lambda x, d: x + d, 3)
+    for name, J in (("x", Jx), ("v", Jv), ("b", Jb), ("s", Js)):
+        np.testing.assert_allclose(jac[name], J, atol=1e-6, err_msg=name)
+    keys = [gtsam.symbol(c, 3) for c in "xvbg"]
+    z = h0 + 0.1
+    f = predicted_nav_factor(*keys, off, model, z, gtsam.noiseModel.Isotropic.Sigma(6, 1.0))
+    vals = gtsam.Values()
+    vals.insert(keys[0], gtsam.Pose3(gtsam.Rot3(R_a), p_a))
+    vals.insert(keys[1], v_a)
+    vals.insert(keys[2], gtsam.imuBias.ConstantBias(ba, np.zeros(3)))
+    vals.insert(keys[3], s0)
+    A, b = f.linearize(vals).jacobian()
+    np.testing.assert_allclose(A, np.hstack([jac["x"], jac["v"], jac["b"], jac["s"]]), atol=1e-9)
+    np.testing.assert_allclose(-b, predicted_nav_model(off, model, R_a, p_a, v_a, ba, s0)[0] - z, atol=1e-9)
+
+
+def test_linearized_once_factor_is_the_first_order_model_at_the_estimate(noiseless):
+    """``linearize_once``: the C++ LinearContainerFactor has the Python factor's Jacobian and
+    error at the linearisation point, and its error stays within second order of the
+    nonlinear one nearby."""
+    from fusion.factors.gnss import gnss_velocity_factor
+
+    res, f, _ = noiseless
+    g = f.graph
+    node = [n for n in f.timeline.nodes if n.committed][-3]
+    v = g.value(node)
+    z = np.asarray(v.vel) + np.array([0.2, -0.1, 0.05])
+    lever = np.array([0.5, -1.0, -0.3])
+    nl = gnss_velocity_factor(X(node.index), V(node.index), z, np.array([0.02, 0.05, -0.1]), lever,
+                              gtsam.noiseModel.Isotropic.Sigma(3, 0.1))
+    lin = g.linearized(nl)
+    vals = gtsam.Values()
+    vals.insert(X(node.index), v.pose)
+    vals.insert(V(node.index), np.asarray(v.vel))
+    assert lin.error(vals) == pytest.approx(nl.error(vals), rel=1e-12)
+    A1, b1 = lin.linearize(vals).jacobian()
+    A2, b2 = nl.linearize(vals).jacobian()
+    np.testing.assert_allclose(A1, A2, atol=1e-12)
+    np.testing.assert_allclose(b1, b2, atol=1e-12)
+    moved = gtsam.Values()
+    d = np.array([1e-3, -2e-3, 1e-3, 0.01, 0.02, -0.01])
+    moved.insert(X(node.index), v.pose.retract(d))
+    moved.insert(V(node.index), np.asarray(v.vel) + 0.01)
+    assert abs(lin.error(moved) - nl.error(moved)) < 1e-4 * nl.error(vals)
+    # only plain Gaussian Python factors are frozen: robust weights must keep iterating
+    assert isinstance(g._measurement_factor(nl, True), gtsam.LinearContainerFactor)
+    assert g._measurement_factor(nl, False) is nl
+    huber = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(1.345),
+                                           gtsam.noiseModel.Isotropic.Sigma(3, 0.1))
+    robust = gnss_velocity_factor(X(node.index), V(node.index), z, np.array([0.02, 0.05, -0.1]), lever, huber)
+    assert g._measurement_factor(robust, True) is robust
+
+
 def test_options_from_toml(tmp_path):
     good = tmp_path / "fusion.toml"
     good.write_text('lag_s = 3.0\nvision_coupling = "key-features"\n[gnss]\nrobust = "huber"\n'
@@ -322,8 +453,18 @@ def test_options_from_toml(tmp_path):
     o = load_fusion_options(good)
     assert o.lag_s == 3.0 and o.vision_coupling.value == "key-features"
     assert o.gnss.robust.value == "huber" and o.imu.grade == "tactical"
+    more = tmp_path / "more.toml"
+    more.write_text('gnss_attachment = "split"\nvision_attachment = "predict"\nexposure_nodes = true\n'
+                    'vision_bias = true\nvision_bias_fraction = 0.3\nvision_bias_tau_s = 20.0\n'
+                    'linearize_once = false\nlinearize_once_rotation_sigma_deg = 2.0\n')
+    o = load_fusion_options(more)
+    assert (o.gnss_attachment.value, o.vision_attachment.value, o.exposure_nodes) == ("split", "predict", True)
+    assert o.vision_bias_states and (o.vision_bias_fraction, o.vision_bias_tau_s) == (0.3, 20.0)
+    assert not o.linearize_once and o.linearize_once_rotation_sigma_deg == 2.0
     for text, key in (("lagg_s = 1\n", "lagg_s"), ("[baro]\ngate_sigma = -1\n", "baro.gate_sigma"),
-                      ("node_spacing_s = 1.5\n", "node_spacing_s"), ('[imu]\ngrade = "magic"\n', "imu.grade")):
+                      ("node_spacing_s = 1.5\n", "node_spacing_s"), ('[imu]\ngrade = "magic"\n', "imu.grade"),
+                      ("vision_bias_fraction = 1.0\n", "vision_bias_fraction"),
+                      ('gnss_attachment = "glue"\n', "gnss_attachment")):
         bad = tmp_path / "bad.toml"
         bad.write_text(text)
         with pytest.raises(ConfigError) as exc:

@@ -143,3 +143,16 @@ def test_pending_buffer_is_bounded_and_ordered():
     assert not p.push(5, "overflow")
     assert p.pop_until(20) == ["a", "b"]
     assert len(p) == 1 and p.drain() == ["c"] and len(p) == 0
+
+
+def test_newest_piece_is_the_last_piece_of_the_segment():
+    buf = ImuBuffer(max_gap_ns=50_000_000)
+    for k in range(4):
+        assert buf.append(ImuSample(k * 5_000_000, np.array([0.1 * k, 0, -9.8]), np.array([0, 0.01 * k, 0]))) is None
+    t_end = buf.latest_t_ns
+    for t0 in (10_000_000, 12_000_000):
+        f, w, dt = buf.newest_piece(t0)
+        (f2, w2, dt2), = buf.segment(t0, t_end)
+        assert np.array_equal(f, f2) and np.array_equal(w, w2) and dt == dt2
+    assert buf.newest_piece(9_000_000) is None  # spans two samples: use segment()
+    assert buf.newest_piece(t_end) is None
