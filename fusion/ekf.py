@@ -87,6 +87,7 @@ from fusion.factors.vision import (
 )
 from fusion.noise import check_covariance
 from fusion.options import FusionOptions, SensorFusion, VisionCoupling
+from fusion.filter import GNSS_DEFAULT_ACCURACY, MAX_RANGE_M
 from fusion.outputs import AidStatus, FilterEvent, Reason, Sensor, SmoothedState, StateEstimate
 
 __all__ = ["EkfOptions", "EkfState", "EkfFilter", "N_ERR", "gate_threshold"]
@@ -201,6 +202,13 @@ class _Meas:
     record: Record
     arrival_t_ns: int
     decision: bool | None = None  # None: not yet evaluated
+
+
+def _gnss_accuracy(rec: GnssFix) -> tuple[float, float, float]:
+    """Reported (horizontal, vertical, velocity) accuracy of a fix; the graph filter's defaults
+    (``fusion.filter.GNSS_DEFAULT_ACCURACY``) where the receiver did not report them (NaN)."""
+    return tuple(d if math.isnan(x) else float(x) for x, d in zip(  # type: ignore[return-value]
+        (rec.h_acc_m, rec.v_acc_m, rec.vel_acc_mps), GNSS_DEFAULT_ACCURACY))
 
 
 def _arrival(record: Record) -> int:
@@ -563,10 +571,13 @@ class EkfFilter:
         if m.sensor is Sensor.GNSS:
             if rec.fix_type < GnssFixType.FIX_3D:
                 raise _Reject(Reason.FLAG_DOWN, f"fix type {rec.fix_type.name}")
-            if not (rec.h_acc_m > 0.0 and rec.v_acc_m > 0.0):
+            h_acc, v_acc, _ = _gnss_accuracy(rec)
+            if not (h_acc > 0.0 and v_acc > 0.0):
                 raise _Reject(Reason.BAD_VALUE, "non-positive reported position accuracy")
             z = self.frame.geodetic_to_ned(rec.lat_deg, rec.lon_deg, rec.height_m)
-            acc2 = np.array([rec.h_acc_m ** 2, rec.h_acc_m ** 2, rec.v_acc_m ** 2])
+            if not (np.all(np.isfinite(z)) and np.linalg.norm(z) <= MAX_RANGE_M):
+                raise _Reject(Reason.BAD_VALUE, f"fix {np.linalg.norm(z):.0f} m from the runway")
+            acc2 = np.array([h_acc ** 2, h_acc ** 2, v_acc ** 2])
             frac = self.options.gnss_bias_fraction
             if not x.gnss_bias_active:
                 if self._gnss_bias_var is None:
@@ -583,13 +594,14 @@ class EkfFilter:
         elif m.sensor is Sensor.GNSS_VELOCITY:
             if rec.fix_type < GnssFixType.FIX_3D:
                 raise _Reject(Reason.FLAG_DOWN, f"fix type {rec.fix_type.name}")
-            if not rec.vel_acc_mps > 0.0:
+            vel_acc = _gnss_accuracy(rec)[2]
+            if not vel_acc > 0.0:
                 raise _Reject(Reason.BAD_VALUE, "non-positive reported velocity accuracy")
             omega = self._imu[k].omega_BinB_radps - x.b_gyro_radps
             h, J_X, J_V = gnss_velocity_model(x.R_BtoN, x.v_BinN_mps, omega, self.p_AinB_m)
             H = _pose_rows(J_X)
             H[:, VE] = J_V
-            Rm = np.eye(3) * rec.vel_acc_mps ** 2
+            Rm = np.eye(3) * vel_acc ** 2
             y = rec.v_inN_mps - h
         elif m.sensor is Sensor.BARO:
             if self.qnh_hpa is None:
@@ -708,7 +720,7 @@ class EkfFilter:
             # roll/pitch/yaw errors are rotations about N's axes: R = Exp(d_N) R_hat, so the
             # body tangent is d_B = R_hat^T d_N
             P[TH, TH] = R.T @ np.diag([tilt ** 2, tilt ** 2, yaw_s ** 2]) @ R
-            sp = max(self.options.init_position_sigma_m, record.h_acc_m, record.v_acc_m)
+            sp = max(self.options.init_position_sigma_m, *_gnss_accuracy(record)[:2])
             P[TR, TR] = np.eye(3) * sp ** 2
             P[VE, VE] = np.eye(3) * fo.init_velocity_sigma_mps ** 2
             x = EkfState(record.t_ns, R, p, v, np.zeros(3), np.zeros(3), 0.0, P)

@@ -311,3 +311,30 @@ def test_missing_metadata_is_reported_and_the_baro_refused(noiseless):
     baro = [s for s in status if s.sensor == "baro"]
     assert baro and all(s.reason == Reason.NO_GEOMETRY.value for s in baro)
     assert est  # the filter runs on
+
+
+def test_unreported_gnss_accuracy_takes_the_defaults_and_far_fixes_are_rejected(noisy):
+    """A receiver that reports no accuracy (NaN, as many MAVLink logs) is fused with the graph
+    filter's defaults; a fix thousands of km from the runway is a bad value, not fused."""
+    fixes = [r for r in noisy.records if isinstance(r, GnssFix)]
+    far = {id(r) for r in fixes[7::10]}
+    unreported = {id(r) for r in fixes[5::3]} - far
+    records = []
+    for r in noisy.records:
+        if id(r) in unreported:
+            r = dataclasses.replace(r, h_acc_m=float("nan"), v_acc_m=float("nan"),
+                                    vel_acc_mps=float("nan"))
+        elif id(r) in far:
+            r = dataclasses.replace(r, lat_deg=-r.lat_deg)  # the other hemisphere
+        records.append(r)
+    f = _filter(noisy, initial=_truth_start(noisy))
+    _, status, _ = _run(f, records)
+    by_time = {(s.sensor, s.t_ns): s for s in status}
+    t_unreported = [r.t_ns for r in fixes if id(r) in unreported]
+    fused = [by_time[("gnss", t)].fused for t in t_unreported if ("gnss", t) in by_time]
+    assert len(fused) > 10 and np.mean(fused) > 0.9
+    vel = [by_time[("gnss_velocity", t)].fused for t in t_unreported if ("gnss_velocity", t) in by_time]
+    assert len(vel) > 10 and np.mean(vel) > 0.9
+    far_status = [by_time[("gnss", r.t_ns)] for r in fixes[7::10]]
+    assert far_status and all(not s.fused and s.reason == Reason.BAD_VALUE.value
+                              and "from the runway" in s.detail for s in far_status)
