@@ -174,3 +174,114 @@ def json_schema(cls: type) -> dict[str, Any]:
             props[f.name] = {"type": "string"}
     return {"type": "object", "title": f"runwaynav.{cls.__name__}", "properties": props,
             "required": [f.name for f in fields(cls)]}
+
+
+# --------------------------------------------------------------------------------------------
+# Integrity monitoring (fusion.integrity): appended, the classes above are unchanged
+# --------------------------------------------------------------------------------------------
+def _json_deep(value: Any) -> Any:
+    """JSON-ready copy of nested dicts / sequences / arrays; NaN and inf become ``None``."""
+    if isinstance(value, dict):
+        return {str(k): _json_deep(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_deep(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return _json_deep(value.tolist())
+    if isinstance(value, enum.Enum):
+        return value.value
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        v = float(value)
+        return v if np.isfinite(v) else None
+    return value
+
+
+class _DeepOutput:
+    def payload(self) -> dict[str, Any]:
+        return {f.name: _json_deep(getattr(self, f.name)) for f in fields(self)}  # type: ignore[arg-type]
+
+
+@dataclass(frozen=True, eq=False)
+class IntegrityStatus(_DeepOutput):
+    """Integrity of the published solution at one decision epoch (``fusion.integrity``).
+
+    Axes of the runway frame R: ``lateral`` (X_R), ``longitudinal`` (Z_R), ``vertical``
+    (height, -Y_R); separations are ``x_published - x_sub`` per monitored sensor, whose
+    sub-solution excludes that sensor (see ``docs/integrity.md``).
+
+    Attributes:
+        t_ns: IMU time of the epoch (the published ``StateEstimate`` of the same ``t_ns``).
+        hpl_m, vpl_m: horizontal / vertical protection levels, m (NaN: not computable).
+        hal_m, val_m: alert limits of the operation, m.
+        available: the protection levels are computable and within the alert limits.
+        alert: the monitor raises an alert (after it was first available: a protection level
+            above its limit or not computable, or a fault detected and not excluded).
+        excluded: sensors excluded so far (in order of exclusion).
+        solution: name of the published solution (``"all"``, ``"-gnss"``, ...).
+        test_statistic: per monitored sensor, ``max_axis |dx| / sigma_ss`` (sigma).
+        test_threshold: per monitored sensor, the detection threshold ``K_fa`` (sigma).
+        separation_m: per monitored sensor, ``dx`` [lateral, longitudinal, vertical], m.
+        threshold_m: per monitored sensor, ``T = K_fa sigma_ss`` per axis, m.
+        innovation_ratio: per sensor of the published solution, windowed NIS divided by its
+            chi-square bound (> 1: inconsistent).
+        sigma_m: 1-sigma of the published solution per axis [lateral, longitudinal, vertical], m.
+    """
+
+    t_ns: int
+    hpl_m: float
+    vpl_m: float
+    hal_m: float
+    val_m: float
+    available: bool
+    alert: bool
+    excluded: tuple[str, ...]
+    solution: str
+    test_statistic: dict[str, float]
+    test_threshold: dict[str, float]
+    separation_m: dict[str, list[float]]
+    threshold_m: dict[str, list[float]]
+    innovation_ratio: dict[str, float]
+    sigma_m: list[float]
+
+
+@dataclass(frozen=True, eq=False)
+class IntegrityEvent(_DeepOutput):
+    """A decision of the integrity monitor, with the numbers behind it.
+
+    Attributes:
+        t_ns: IMU time of the decision.
+        kind: ``available``, ``fault_detected``, ``sensor_excluded``, ``exclusion_failed``,
+            ``fault_cleared``, ``alert``, ``alert_cleared``, ``innovation_inconsistent``,
+            ``innovation_consistent``, ``sub_solution_reset``, ``sub_solution_initialised``.
+        sensor: the sensor concerned (``""`` when none).
+        reason: words for a log.
+        values: the numbers behind the decision (test statistics, thresholds, PLs, ...).
+    """
+
+    t_ns: int
+    kind: str
+    sensor: str
+    reason: str
+    values: dict[str, Any]
+
+
+def integrity_json_schema(cls: type) -> dict[str, Any]:
+    """JSON Schema of :class:`IntegrityStatus` / :class:`IntegrityEvent` payloads (the generic
+    :func:`json_schema` does not know dict and tuple fields)."""
+    number = {"type": ["number", "null"]}
+    vec = {"type": "array", "items": number}
+    types: dict[str, dict[str, Any]] = {
+        "int": {"type": "integer"}, "float": number, "bool": {"type": "boolean"},
+        "str": {"type": "string"},
+        "tuple[str, ...]": {"type": "array", "items": {"type": "string"}},
+        "dict[str, float]": {"type": "object", "additionalProperties": number},
+        "dict[str, list[float]]": {"type": "object", "additionalProperties": vec},
+        "list[float]": vec,
+        "dict[str, Any]": {"type": "object"},
+    }
+    props = {f.name: types[str(f.type)] for f in fields(cls)}
+    return {"type": "object", "title": f"runwaynav.{cls.__name__}", "properties": props,
+            "required": [f.name for f in fields(cls)]}
