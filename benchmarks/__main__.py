@@ -10,6 +10,7 @@ BENCHMARKS = {
     "vision": "benchmarks.bench_vision",
     "fusion": "benchmarks.bench_fusion",
     "fusion_soak": "benchmarks.bench_fusion_soak",
+    "campaign": "benchmarks.bench_campaign",
 }
 
 

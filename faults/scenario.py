@@ -10,19 +10,54 @@ seed = 3
 ```
 
 Unknown types or keys, wrong types and bad values raise ``ConfigError`` naming the file and the
-key (``fault[1].rate_inN_mps``). The same tables may sit in a simulation scenario file.
+key (``fault[1].rate_inN_mps``).
+
+**Fault scenario files** (:func:`load_fault_scenario`, built-ins in
+``faults/builtin/scenario/``) combine an approach, its faults and the filter settings: a
+simulation scenario (read by ``datasets.scenario``, which knows nothing of faults) plus
+``[[fault]]`` tables, a ``[fusion]`` and an ``[integrity]`` table, and optionally
+``base = "<simulation scenario>"`` to start from::
+
+    name = "gnss-ramp"
+    base = "septfonds-wide"
+    [approach]
+    start_distance_m = 900.0
+    [[fault]]
+    type = "gnss.ramp"
+    from_distance_m = 600.0
+    [integrity]
+    operation = "lpv-200"
+
+The approach part goes to ``datasets.scenario.load_scenario`` through a temporary file (its
+relative runway / aircraft / camera references made absolute first), ``[fusion]`` to
+``fusion.options.load_fusion_options``, ``[integrity]`` to
+``fusion.integrity.load_integrity_options``; every error names this file and the full key.
 """
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
+import re
+import tempfile
+import tomllib
 import typing
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
+import tomli_w
+
 from datasets import config
 from datasets.errors import ConfigError
+from datasets.scenario import Scenario, load_scenario
 from faults.models import FAULT_TYPES, Fault, Window
+
+if typing.TYPE_CHECKING:  # imported where used: ``import faults`` stays free of GTSAM
+    from fusion.integrity import IntegrityOptions
+    from fusion.options import FusionOptions
 
 _WINDOW_KEYS = ("start_s", "end_s", "from_distance_m", "to_distance_m")
 
@@ -124,3 +159,213 @@ def load_faults(name_or_path: str | Path) -> list[Fault]:
     if unknown:
         raise ConfigError(source, sorted(unknown)[0], "unknown key (a fault file has [[fault]] tables)")
     return faults_from_tables(source, table.get("fault", []))
+
+
+# --- fault scenario files: an approach, its faults and the filter settings -------------------------
+#: the tables of a fault-scenario file that are not the simulation scenario's
+_FAULT_SCENARIO_TABLES = ("base", "fault", "fusion", "integrity")
+#: keys of a simulation scenario that name other files (resolved relative to their own file)
+_REF_KEYS = (("approach", "runway"), ("approach", "aircraft"))
+_KEY_PART = re.compile(r"^([A-Za-z_][A-Za-z0-9_]*)((?:\[\d+\])*)$")
+
+
+def builtin_names(kind: str) -> list[str]:
+    """Names of the built-ins of ``faults/builtin/<kind>/`` (``scenario``, ``campaign``)."""
+    folder = resources.files("faults") / "builtin" / kind
+    if not folder.is_dir():
+        return []
+    return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".toml"))
+
+
+def resolve(kind: str, name_or_path: str | Path) -> tuple[str, dict[str, Any], Path | None]:
+    """A built-in of ``faults/builtin/<kind>/`` by name, else a TOML file.
+
+    Returns ``(source label, parsed table, folder of the file or None for a built-in)``.
+
+    Raises:
+        ConfigError: unknown name, unreadable file or invalid TOML.
+    """
+    text = str(name_or_path)
+    if text in builtin_names(kind):
+        label = f"built-in {kind} '{text}'"
+        body = (resources.files("faults") / "builtin" / kind / f"{text}.toml").read_text()
+        try:
+            return label, tomllib.loads(body), None
+        except tomllib.TOMLDecodeError as exc:  # pragma: no cover - built-ins are tested
+            raise ConfigError(label, "", f"invalid TOML: {exc}") from None
+    if not Path(text).is_file():
+        known = ", ".join(builtin_names(kind)) or "none"
+        raise ConfigError(text, "", f"no such file, and not a built-in fault {kind} "
+                                    f"(built-ins: {known})")
+    source, table = config.resolve("", text)
+    return source, table, Path(text).resolve().parent
+
+
+def _split_key(source: str, dotted: str) -> list[str | int]:
+    """``"fault[0].rate_inN_mps"`` -> ``["fault", 0, "rate_inN_mps"]``."""
+    parts: list[str | int] = []
+    for token in dotted.split("."):
+        m = _KEY_PART.match(token)
+        if m is None:
+            raise ConfigError(source, dotted, "not a key path (use e.g. approach.start_distance_m "
+                                              "or fault[0].rate_inN_mps)")
+        parts.append(m.group(1))
+        parts.extend(int(i) for i in re.findall(r"\[(\d+)\]", m.group(2)))
+    return parts
+
+
+def set_key(source: str, table: dict[str, Any], dotted: str, value: Any) -> None:
+    """Set ``dotted`` (``approach.start_distance_m``, ``fault[0].rate_inN_mps``) in a parsed
+    table in place; missing tables are created, list indices must exist."""
+    parts = _split_key(source, dotted)
+    node: Any = table
+    for here, nxt in zip(parts[:-1], parts[1:]):
+        if isinstance(here, int):
+            if not isinstance(node, list) or here >= len(node):
+                raise ConfigError(source, dotted, f"index [{here}] does not exist in the scenario")
+            node = node[here]
+            continue
+        if not isinstance(node, dict):
+            raise ConfigError(source, dotted, f"{here!r} is not inside a table")
+        if here not in node:
+            if isinstance(nxt, int):
+                raise ConfigError(source, dotted, f"the scenario has no {here!r} array")
+            node[here] = {}
+        node = node[here]
+    last = parts[-1]
+    if isinstance(last, int):
+        if not isinstance(node, list) or last >= len(node):
+            raise ConfigError(source, dotted, f"index [{last}] does not exist in the scenario")
+        node[last] = value
+    elif not isinstance(node, dict):
+        raise ConfigError(source, dotted, "the parent is not a table")
+    else:
+        node[last] = value
+
+
+def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    """``over`` on top of ``base``: tables merge key by key, anything else (arrays of tables
+    included) is replaced."""
+    out = copy.deepcopy(base)
+    for k, v in over.items():
+        both = isinstance(v, dict) and isinstance(out.get(k), dict)
+        out[k] = _merge(out[k], v) if both else copy.deepcopy(v)
+    return out
+
+
+def _absolute_refs(table: dict[str, Any], folder: Path | None) -> dict[str, Any]:
+    """Runway, aircraft and camera references relative to ``folder`` made absolute, so the
+    table means the same wherever it is written."""
+    if folder is None:
+        return table
+    out = copy.deepcopy(table)
+
+    def fix(holder: Any, key: str) -> None:
+        if isinstance(holder, dict) and isinstance(holder.get(key), str):
+            ref = Path(holder[key])
+            if not ref.is_absolute() and (folder / ref).is_file():
+                holder[key] = str(folder / ref)
+
+    for tab, key in _REF_KEYS:
+        fix(out.get(tab), key)
+    for cam in out.get("camera", []) if isinstance(out.get("camera"), list) else []:
+        fix(cam, "model")
+    return out
+
+
+@dataclass(frozen=True)
+class FaultScenario:
+    """A fault scenario file resolved: the approach, its faults and the filter settings.
+
+    Attributes:
+        name, description: from the file (the name defaults to the file's stem).
+        source: where it was loaded from.
+        scenario: the simulation scenario (``datasets.scenario.Scenario``).
+        faults: the ``[[fault]]`` tables, in order.
+        fusion: ``[fusion]`` as :class:`fusion.options.FusionOptions` (defaults when absent).
+        integrity: ``[integrity]`` as :class:`fusion.integrity.IntegrityOptions` (defaults when
+            absent).
+        table: the merged table the scenario was built from (base, file and overrides).
+    """
+
+    name: str
+    description: str
+    source: str
+    scenario: Scenario
+    faults: tuple[Fault, ...]
+    fusion: FusionOptions
+    integrity: IntegrityOptions
+    table: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
+
+
+def _via_file(source: str, prefix: str, table: dict[str, Any], loader: Callable[[Path], Any]) -> Any:
+    """Run a file loader of a lower layer on a table: written to a temporary TOML file, errors
+    renamed to the real source and key path."""
+    with tempfile.TemporaryDirectory(prefix="runwaynav-") as tmp:
+        path = Path(tmp) / f"{prefix or 'scenario'}.toml"
+        try:
+            path.write_text(tomli_w.dumps(table))
+        except (TypeError, ValueError) as exc:  # e.g. an override of None from Python
+            raise ConfigError(source, prefix, f"a value is not representable in TOML: {exc}") from None
+        try:
+            return loader(path)
+        except ConfigError as exc:
+            key = ".".join(p for p in (prefix, exc.key) if p)
+            raise ConfigError(source, key, exc.reason.replace(str(path), source)) from None
+
+
+def load_fault_scenario(name_or_path: str | Path,
+                        overrides: Mapping[str, Any] | None = None) -> FaultScenario:
+    """A fault scenario: a built-in name (``faults/builtin/scenario/``) or a TOML file.
+
+    The file is a simulation scenario (``docs/formats/scenario.md``; ``datasets.scenario``
+    reads that part) plus ``[[fault]]`` tables, a ``[fusion]`` table (the keys of a fusion
+    options file) and an ``[integrity]`` table. ``base = "septfonds-wide"`` starts from a
+    simulation scenario (built-in or path) and merges the file's tables over it. ``overrides``
+    (dotted key -> value, as campaign sweeps give) are set last.
+
+    Raises:
+        ConfigError: naming the file and the key, for any problem in any part.
+    """
+    source, table, folder = resolve("scenario", name_or_path)
+    table = _absolute_refs(table, folder)
+    base = table.get("base")
+    if base is not None:
+        if not isinstance(base, str):
+            raise ConfigError(source, "base", f"must be a scenario name or path, got {base!r}")
+        ref = str(folder / base) if folder is not None and (folder / base).is_file() else base
+        try:
+            base_source, base_table = config.resolve("scenario", ref)
+        except ConfigError as exc:
+            raise ConfigError(source, "base", f"{base!r}: {exc}") from None
+        base_folder = Path(ref).resolve().parent if Path(ref).is_file() else None
+        table = _merge(_absolute_refs(base_table, base_folder), table)
+    default_name = Path(str(name_or_path)).stem
+    table.setdefault("name", default_name)
+    for key, value in (overrides or {}).items():
+        set_key(source, table, key, copy.deepcopy(value))
+    approach = {k: v for k, v in table.items() if k not in _FAULT_SCENARIO_TABLES}
+    for key in ("fusion", "integrity"):
+        if not isinstance(table.get(key, {}), dict):
+            raise ConfigError(source, key, "must be a table")
+    scenario = _via_file(source, "", approach, load_scenario)
+    scenario = dataclasses.replace(scenario, source=source)
+    faults = tuple(faults_from_tables(source, table.get("fault", [])))
+    from fusion.options import FusionOptions, load_fusion_options
+
+    fusion_table = table.get("fusion", {})
+    fusion = (_via_file(source, "fusion", fusion_table, load_fusion_options) if fusion_table
+              else FusionOptions())
+    integrity = _integrity_options(source, table.get("integrity", {}))
+    return FaultScenario(name=str(table["name"]), description=str(table.get("description", "")),
+                         source=source, scenario=scenario, faults=faults, fusion=fusion,
+                         integrity=integrity, table=table)
+
+
+def _integrity_options(source: str, table: dict[str, Any]) -> IntegrityOptions:
+    from fusion.integrity import load_integrity_options
+
+    try:
+        return load_integrity_options(table)
+    except ConfigError as exc:
+        raise ConfigError(source, ".".join(p for p in ("integrity", exc.key) if p), exc.reason) from None

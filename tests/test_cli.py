@@ -59,7 +59,8 @@ def test_bad_scenario_file_names_key(tmp_path, capsys):
 def test_list_shows_builtins(capsys):
     assert main(["list"]) == 0
     out = capsys.readouterr().out
-    for name in ("septfonds-gnss-loss", "loan09-c2land", "sztaki-narrow", "k50", "septfonds"):
+    for name in ("septfonds-gnss-loss", "loan09-c2land", "sztaki-narrow", "k50", "septfonds",
+                 "gnss-step", "ils-beam-bends", "nominal", "gnss-failure"):
         assert name in out
 
 
