@@ -7,25 +7,75 @@ recording give the same records. The link is built to survive a real radio link:
 - only the configured system (and component) is accepted; without one, the link locks onto the
   first system that sends a HEARTBEAT; everything else is a counted rejection;
 - with a signing key, packets that are unsigned, badly signed or replayed (old timestamp) are
-  rejected by pymavlink's MAVLink 2 signing check and counted;
+  rejected by the MAVLink 2 signing check and counted. The check is ours
+  (:func:`_checked_signature`): pymavlink's records a stream's timestamp before it verifies the
+  signature, so a single forged packet with a future timestamp would lock the genuine sender
+  out; and the connection is MAVLink 2 from the start, because pymavlink's switch from 1 to 2
+  on the first MAVLink 2 packet builds a new parser without the signing set-up;
 - malformed packets (CRC errors, truncated frames, unknown ids) are counted and skipped;
 - decoded records wait in a bounded queue: when the consumer falls behind the oldest are dropped
   and counted, so a flood cannot grow memory;
 - every accepted packet is written to a ``.tlog`` recording (receive stamp + bytes) when asked,
-  which :class:`~datasets.logs.mavlink_log.TlogReader` replays.
+  which :class:`~datasets.logs.mavlink_log.TlogReader` replays;
+- duplicated packets (same sender, sequence number and bytes within the last
+  ``DUPLICATE_WINDOW`` packets of that sender) are rejected and counted; gaps in a sender's
+  sequence numbers are counted as lost packets, steps back as reordered ones;
+- a sender that reboots (its clock steps back by more than a second, see ``TelemetryDecoder``)
+  and a link that falls silent for ``silence_s`` and comes back are reported to the consumer as
+  :class:`LinkEvent` items in the queue, in order with the records around them;
+- a connection that fails (a serial adapter unplugged, a TCP peer gone) is reopened every
+  ``reconnect_s`` until it works again (``LinkEvent`` ``link_lost`` / ``link_restored``).
+
+The consumer calls :meth:`MavlinkLink.get` (records only) or :meth:`MavlinkLink.get_items`
+(``(receive time, record or event)`` pairs; the receive time is ``time.monotonic_ns()`` when the
+packet was parsed, for latency measurements). Both wake as soon as something arrives.
 """
 from __future__ import annotations
 
+import hashlib
+import socket
 import threading
 import time
 from collections import Counter, deque
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable, Union
 
 from datasets.errors import ConfigError, DatasetError
 from datasets.logs.mavlink_log import TelemetryDecoder
 from datasets.records import Record
+
+#: a repeated packet is recognised among this many recent packets of the same sender
+DUPLICATE_WINDOW = 64
+#: UDP socket receive buffer asked for, bytes (the kernel may cap it: net.core.rmem_max)
+UDP_RECEIVE_BUFFER = 4 * 1024 * 1024
+#: the decoder's report keeps this many of the latest clock events on a live link (bounded)
+_KEEP_TIME_EVENTS = 500
+
+
+def _checked_signature(mav: Any, key: bytes) -> Callable[[Any, int, int], bool]:
+    """A MAVLink 2 signature check for ``mav`` (pymavlink's parser) that verifies the signature
+    *before* it looks at or records the timestamp; the timestamp rules are MAVLink's: per
+    (link id, system, component) stream strictly increasing, and a new stream at most one
+    minute behind our own timestamp."""
+    signing = mav.signing
+
+    def check(msgbuf: Any, src_system: int, src_component: int) -> bool:
+        buf = bytes(msgbuf)
+        if hashlib.sha256(key + buf[:-6]).digest()[:6] != buf[-6:]:
+            return False
+        timestamp = int.from_bytes(buf[-12:-6], "little")
+        stream = (buf[-13], src_system, src_component)
+        last = signing.stream_timestamps.get(stream)
+        if last is not None and timestamp <= last:
+            return False  # a replayed (or reordered) packet
+        if last is None and timestamp + 6000 * 1000 < signing.timestamp:
+            return False  # a new stream more than a minute old
+        signing.stream_timestamps[stream] = timestamp
+        signing.timestamp = max(signing.timestamp, timestamp)
+        return True
+
+    return check
 
 
 @dataclass(frozen=True)
@@ -44,6 +94,13 @@ class LinkOptions:
         record_to: write every accepted packet to this ``.tlog`` file.
         gnss_latency_ms: passed to the decoder (see ``TelemetryDecoder``).
         poll_s: how long the receiver thread waits for a packet before checking for close().
+        ignore_ids: (system, component) pairs whose packets are dropped without counting as
+            wrong senders: our own output echoed back by a router.
+        silence_s: no packet for this long is reported as a ``silence`` event (and the packet
+            that ends it as ``resumed``).
+        reconnect_s: wait between attempts to reopen a connection that failed.
+        camera_name: the camera name given to decoded exposures and vision fixes (the name the
+            filter's ``cameras`` mapping knows the camera by).
     """
 
     connection: str
@@ -55,6 +112,10 @@ class LinkOptions:
     record_to: Path | None = None
     gnss_latency_ms: float = 0.0
     poll_s: float = 0.05
+    ignore_ids: tuple[tuple[int, int], ...] = ()
+    silence_s: float = 1.0
+    reconnect_s: float = 0.5
+    camera_name: str = "cam0"
 
     def __post_init__(self) -> None:
         if not self.connection or not isinstance(self.connection, str):
@@ -69,6 +130,30 @@ class LinkOptions:
             raise ConfigError("link", "queue_size", f"must be within [1, 1e7], got {self.queue_size}")
         if not 0.001 <= self.poll_s <= 5.0:
             raise ConfigError("link", "poll_s", f"must be within [0.001, 5] s, got {self.poll_s}")
+        if not 0.01 <= self.silence_s <= 3600:
+            raise ConfigError("link", "silence_s", f"must be within [0.01, 3600] s, got {self.silence_s}")
+        if not 0.01 <= self.reconnect_s <= 60:
+            raise ConfigError("link", "reconnect_s", f"must be within [0.01, 60] s, got {self.reconnect_s}")
+
+
+@dataclass(frozen=True)
+class LinkEvent:
+    """Something that happened on the link, queued in order with the records.
+
+    Attributes:
+        kind: ``reboot`` (the sender's clock restarted), ``silence`` (no packet for
+            ``silence_s``), ``resumed`` (the first packet after a silence), ``link_lost`` (the
+            connection failed), ``link_restored`` (reopened).
+        detail: words for a log.
+        t_ns: sender time (decoder timeline) where known, else -1.
+    """
+
+    kind: str
+    detail: str
+    t_ns: int = -1
+
+
+Item = Union[Record, LinkEvent]
 
 
 @dataclass
@@ -80,9 +165,17 @@ class LinkStats:
         accepted: packets from the accepted system that reached the decoder.
         records: records produced.
         dropped: records dropped because the consumer fell behind.
-        rejected: reason -> count (wrong system, signing, malformed, decoder rejections).
+        rejected: reason -> count (wrong system, signing, malformed, duplicates, decoder
+            rejections).
         system: the system id accepted (configured or locked onto).
         queue_high_water: the most records that were waiting at once.
+        lost: packets missing from the accepted senders' sequence numbers (an estimate: a
+            reordered packet counts as lost when its gap is seen, and is then counted as
+            ``reordered`` too).
+        reordered: packets that arrived after a later one of the same sender.
+        reboots: sender reboots seen (decoder clock).
+        reconnects: times the connection was reopened after failing.
+        sent: packets written with :meth:`MavlinkLink.send`.
     """
 
     packets: int = 0
@@ -92,6 +185,11 @@ class LinkStats:
     rejected: Counter = field(default_factory=Counter)
     system: int | None = None
     queue_high_water: int = 0
+    lost: int = 0
+    reordered: int = 0
+    reboots: int = 0
+    reconnects: int = 0
+    sent: int = 0
 
 
 class MavlinkLink:
@@ -103,31 +201,59 @@ class MavlinkLink:
 
     def __init__(self, options: LinkOptions) -> None:
         self.options = options
-        self._decoder = TelemetryDecoder(gnss_latency_ms=options.gnss_latency_ms)
-        self._queue: deque[Record] = deque()
+        self._decoder = TelemetryDecoder(gnss_latency_ms=options.gnss_latency_ms,
+                                         camera_name=options.camera_name)
+        self._queue: deque[tuple[int, Item]] = deque()
         self._lock = threading.Lock()
+        self._ready = threading.Condition(self._lock)
+        self._send_lock = threading.Lock()
         self._stats = LinkStats(system=options.accept_system)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._conn: Any = None
         self._record_fh: Any = None
         self._error: BaseException | None = None
+        self._recent: dict[tuple[int, int], deque[bytes]] = {}
+        self._last_seq: dict[tuple[int, int], int] = {}
+        self._n_time_events = 0
+        self._last_packet_ns: int | None = None
+        self._silent = False
 
     # --- life cycle ----------------------------------------------------------------------------
-    def start(self) -> "MavlinkLink":
+    def _open(self) -> Any:
         from pymavlink import mavutil
 
+        conn = mavutil.mavlink_connection(
+            self.options.connection, baud=self.options.baud, robust_parsing=True,
+            source_system=255, source_component=190, autoreconnect=True)
+        if self.options.signing_key is not None:
+            # MAVLink 2 from the start: pymavlink switches a MAVLink 1 connection to 2 on the
+            # first MAVLink 2 byte by building a new parser, which silently drops the signing
+            # set-up (every packet would then pass). Signing needs MAVLink 2 anyway.
+            if getattr(conn, "WIRE_PROTOCOL_VERSION", "2.0") != "2.0":
+                conn.auto_mavlink_version(b"\xfd")
+            conn.setup_signing(self.options.signing_key, sign_outgoing=False,
+                               allow_unsigned_callback=None)
+            conn.mav.check_signature = _checked_signature(conn.mav, self.options.signing_key)
+        port = getattr(conn, "port", None)
+        if isinstance(port, socket.socket) and port.type == socket.SOCK_DGRAM:
+            try:  # room for a burst while the consumer holds the interpreter (GTSAM update)
+                port.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, UDP_RECEIVE_BUFFER)
+            except OSError:
+                pass
+        return conn
+
+    def start(self) -> "MavlinkLink":
         try:
-            self._conn = mavutil.mavlink_connection(
-                self.options.connection, baud=self.options.baud, robust_parsing=True,
-                source_system=255, source_component=190, autoreconnect=True)
+            self._conn = self._open()
         except Exception as exc:  # pymavlink raises OSError, ValueError, serial errors...
             raise DatasetError(self.options.connection, f"cannot open the link: {exc}") from exc
-        if self.options.signing_key is not None:
-            self._conn.setup_signing(self.options.signing_key, sign_outgoing=False,
-                                     allow_unsigned_callback=None)
         if self.options.record_to is not None:
-            self._record_fh = open(self.options.record_to, "wb")
+            try:
+                self._record_fh = open(self.options.record_to, "wb")
+            except OSError as exc:
+                self._conn.close()
+                raise DatasetError(self.options.record_to, f"cannot write the recording: {exc}") from exc
         self._thread = threading.Thread(target=self._run, name="mavlink-link", daemon=True)
         self._thread.start()
         return self
@@ -142,9 +268,10 @@ class MavlinkLink:
                 self._conn.close()
             except OSError:
                 pass
-        if self._record_fh is not None:
-            self._record_fh.close()
-            self._record_fh = None
+        with self._lock:
+            if self._record_fh is not None:
+                self._record_fh.close()
+                self._record_fh = None
 
     def __enter__(self) -> "MavlinkLink":
         return self.start()
@@ -153,19 +280,38 @@ class MavlinkLink:
         self.close()
 
     # --- consumer side ----------------------------------------------------------------------------
-    def get(self, timeout_s: float = 0.0) -> list[Record]:
-        """All records received since the last call (waits up to ``timeout_s`` for the first)."""
-        deadline = time.monotonic() + max(timeout_s, 0.0)
-        while True:
-            with self._lock:
-                if self._queue or time.monotonic() >= deadline:
-                    out = list(self._queue)
-                    self._queue.clear()
-                    break
-            time.sleep(min(0.002, max(deadline - time.monotonic(), 0.0)))
+    def get_items(self, timeout_s: float = 0.0) -> list[tuple[int, Item]]:
+        """``(receive time ns, record or LinkEvent)`` pairs received since the last call, in
+        arrival order; waits up to ``timeout_s`` for the first (woken as soon as one arrives).
+        The receive time is ``time.monotonic_ns()`` when the packet was parsed."""
+        with self._ready:
+            if not self._queue and timeout_s > 0:
+                self._ready.wait_for(lambda: bool(self._queue) or self._stop.is_set(),
+                                     timeout=timeout_s)
+            out = list(self._queue)
+            self._queue.clear()
         if self._error is not None and not out:
             raise DatasetError(self.options.connection, f"link failed: {self._error}")
         return out
+
+    def get(self, timeout_s: float = 0.0) -> list[Record]:
+        """All records received since the last call (waits up to ``timeout_s`` for the first)."""
+        return [item for _, item in self.get_items(timeout_s) if not isinstance(item, LinkEvent)]
+
+    def send(self, buf: bytes) -> bool:
+        """Write a packet on the input connection (replies to the sender); False if it failed
+        (no peer known yet, the connection is down)."""
+        conn = self._conn
+        if conn is None:
+            return False
+        try:
+            with self._send_lock:
+                conn.write(buf)
+        except (OSError, ValueError):
+            return False
+        with self._lock:
+            self._stats.sent += 1
+        return True
 
     def stats(self) -> LinkStats:
         """A snapshot of the counters (decoder rejections included)."""
@@ -174,30 +320,105 @@ class MavlinkLink:
             rejected = Counter(s.rejected)
             rejected.update(self._decoder.report.rejected)
             return LinkStats(s.packets, s.accepted, s.records, s.dropped, rejected, s.system,
-                             s.queue_high_water)
+                             s.queue_high_water, s.lost, s.reordered, s.reboots, s.reconnects,
+                             s.sent)
 
     @property
     def report(self):
         """The decoder's report (streams, time events, warnings) so far."""
         return self._decoder.report
 
+    def metadata(self, records: list[Record]) -> dict[str, str]:
+        """What the telemetry so far implies for a consumer (the decoder's ``metadata``: IMU
+        noise of logged samples, baro QNH at the first 3-D fix, ...), as a ``.tlog`` reader
+        gives it; empty when the decoder offers none."""
+        with self._lock:
+            fn = getattr(self._decoder, "metadata", None)
+            return dict(fn(records)) if fn is not None else {}
+
     # --- receiver thread ------------------------------------------------------------------------
     def _run(self) -> None:
-        conn = self._conn
-        try:
-            while not self._stop.is_set():
+        while not self._stop.is_set():
+            conn = self._conn
+            try:
                 msg = conn.recv_match(blocking=True, timeout=self.options.poll_s)
-                if msg is None:
-                    continue
-                self._handle(msg)
-        except Exception as exc:  # keep the reason for the consumer; never die silently
-            self._error = exc
+            except Exception as exc:  # the connection failed: reopen it until it works
+                self._reconnect(exc)
+                continue
+            now = time.monotonic_ns()
+            if msg is None:
+                self._check_silence(now)
+                continue
+            try:
+                self._handle(msg, now)
+            except Exception as exc:  # keep the reason for the consumer; never die silently
+                self._error = exc
+                with self._ready:
+                    self._ready.notify_all()
+                return
 
-    def _handle(self, msg: Any) -> None:
-        with self._lock:  # the decoder and counters are shared with stats()/get()
-            self._handle_locked(msg)
+    def _reconnect(self, exc: BaseException) -> None:
+        now = time.monotonic_ns()
+        self._push(now, LinkEvent("link_lost", f"{type(exc).__name__}: {exc}"))
+        try:
+            self._conn.close()
+        except Exception:  # already broken
+            pass
+        while not self._stop.wait(self.options.reconnect_s):
+            try:
+                self._conn = self._open()
+            except Exception:  # still down
+                continue
+            with self._lock:
+                self._stats.reconnects += 1
+            self._push(time.monotonic_ns(), LinkEvent("link_restored", self.options.connection))
+            return
 
-    def _handle_locked(self, msg: Any) -> None:
+    def _check_silence(self, now: int) -> None:
+        last = self._last_packet_ns
+        if last is not None and not self._silent and now - last > self.options.silence_s * 1e9:
+            self._silent = True
+            self._push(now, LinkEvent("silence", f"no packet for {(now - last) / 1e9:.2f} s"))
+
+    def _push(self, now: int, item: Item) -> None:
+        with self._ready:
+            self._enqueue(now, item)
+            self._ready.notify_all()
+
+    def _enqueue(self, now: int, item: Item) -> None:
+        st = self._stats
+        if len(self._queue) >= self.options.queue_size:
+            self._queue.popleft()
+            st.dropped += 1
+        self._queue.append((now, item))
+        st.queue_high_water = max(st.queue_high_water, len(self._queue))
+
+    def _handle(self, msg: Any, now: int = 0) -> None:
+        with self._ready:  # the decoder and counters are shared with stats()/get()
+            self._handle_locked(msg, now or time.monotonic_ns())
+            if self._queue:
+                self._ready.notify_all()
+
+    def _duplicate_or_sequence(self, msg: Any, src: int, comp: int) -> bool:
+        """True if ``msg`` repeats a recent packet of its sender; counts lost/reordered ones."""
+        key = (src, comp)
+        buf = bytes(msg.get_msgbuf())
+        recent = self._recent.setdefault(key, deque(maxlen=DUPLICATE_WINDOW))
+        if buf in recent:
+            return True
+        recent.append(buf)
+        seq = msg.get_seq()
+        last = self._last_seq.get(key)
+        if last is not None:
+            step = (seq - last) % 256
+            if step == 0 or step > 128:  # behind the newest: a late (reordered) packet
+                self._stats.reordered += 1
+                return False
+            self._stats.lost += step - 1
+        self._last_seq[key] = seq
+        return False
+
+    def _handle_locked(self, msg: Any, now: int) -> None:
         st = self._stats
         st.packets += 1
         mtype = msg.get_type()
@@ -205,6 +426,9 @@ class MavlinkLink:
             self._decoder.feed(msg)  # counted as a malformed packet by the decoder
             return
         src, comp = msg.get_srcSystem(), msg.get_srcComponent()
+        if (src, comp) in self.options.ignore_ids:
+            st.rejected["own packet echoed back"] += 1
+            return
         if st.system is None:
             if mtype != "HEARTBEAT" or src == 0:
                 st.rejected["before the first HEARTBEAT"] += 1
@@ -216,15 +440,27 @@ class MavlinkLink:
         if self.options.accept_component is not None and comp != self.options.accept_component:
             st.rejected[f"wrong component id {comp}"] += 1
             return
+        if self._duplicate_or_sequence(msg, src, comp):
+            st.rejected["duplicate packet"] += 1
+            return
         st.accepted += 1
+        if self._silent:
+            self._silent = False
+            gap = (now - (self._last_packet_ns or now)) / 1e9
+            self._enqueue(now, LinkEvent("resumed", f"packets again after {gap:.2f} s"))
+        self._last_packet_ns = now
         if self._record_fh is not None:
             stamp = int(getattr(msg, "_timestamp", time.time()) * 1e6)
             self._record_fh.write(stamp.to_bytes(8, "big") + bytes(msg.get_msgbuf()))
         records = self._decoder.feed(msg)
+        events = self._decoder.report.time_events
+        for ev in events[self._n_time_events:]:
+            if ev.kind == "reboot":
+                st.reboots += 1
+                self._enqueue(now, LinkEvent("reboot", ev.detail, ev.t_ns))
+        if len(events) > 2 * _KEEP_TIME_EVENTS:  # a reordering link adds one per late packet
+            del events[:-_KEEP_TIME_EVENTS]
+        self._n_time_events = len(events)
         for rec in records:
-            if len(self._queue) >= self.options.queue_size:
-                self._queue.popleft()
-                st.dropped += 1
-            self._queue.append(rec)
+            self._enqueue(now, rec)
         st.records += len(records)
-        st.queue_high_water = max(st.queue_high_water, len(self._queue))

@@ -9,6 +9,7 @@ and maps messages to our records:
 | :class:`GnssFix` | GPS_RAW_INT, GPS2_RAW, GPS_INPUT | GPS (+ GPA accuracies and geoid undulation) |
 | :class:`BaroSample` | SCALED_PRESSURE/2/3 | BARO (instance 0) |
 | :class:`CameraExposure` | CAMERA_TRIGGER | CAM, TRIG |
+| :class:`VisionFix` | RWN_KEY DEBUG_FLOAT_ARRAY + ODOMETRY or VISION_POSITION_ESTIMATE (``runwaynav vision-sensor``, docs/formats/vision-sensor.md) | |
 | :class:`AutopilotEstimate` | ATTITUDE, GLOBAL_POSITION_INT, AHRS2/3 | XKF1/NKF1 (core 0), EKF1, POS, AHR2, ATT |
 
 Autopilot estimates are references for comparison, never fused. EKF positions (PN/PE/PD) are
@@ -33,10 +34,18 @@ the geoid undulation (``Und``) on newer firmware and MAVLink 2 carries ``alt_ell
 neither is present the height is AMSL and the report says so.
 
 Bad messages (CRC errors, values that are NaN or absurd, fixes without a 3D solution) are
-rejected and counted by reason, never passed on.
+rejected and counted by reason, never passed on. Damage below the message level is counted too:
+bytes the parser skipped to resynchronise, an incomplete last record (a truncated file), FMT
+records pymavlink cannot use (dropped, with the messages they describe); pymavlink's console
+output is captured into the report's warnings instead of being printed. Reports stay bounded on
+a live link: at most :data:`MAX_TIME_EVENTS` time events and :data:`MAX_REJECTION_KINDS`
+rejection reasons are kept, the rest only counted.
 """
 from __future__ import annotations
 
+import contextlib
+import io
+import logging
 import math
 import os
 from collections import Counter
@@ -46,10 +55,12 @@ from typing import Any, Callable, Iterator
 
 import numpy as np
 
+from datasets import atmosphere
 from datasets.errors import DatasetError
 from datasets.logs.base import LogReader, LogSummary
 from datasets.frames import R_from_euler, quat_wxyz_from_R
 from datasets.geodesy import LocalFrame
+from datasets import vision_mavlink as _vm
 from datasets.records import (AutopilotEstimate, BaroSample, CameraExposure, GnssFix,
                               GnssFixType, ImuSample, Record)
 
@@ -66,6 +77,20 @@ MAX_GYRO_RADPS = 40.0
 GYRO_FULL_SCALE_RADPS = math.radians(2000.0) * 0.99
 ACCEL_FULL_SCALE_MPS2 = 16 * G0 * 0.99
 DATAFLASH_MAGIC = b"\xa3\x95"
+#: time events kept in a report; later ones are only counted (bounded memory on a live link)
+MAX_TIME_EVENTS = 1000
+#: distinct rejection reasons kept in a report; later ones are counted under one key
+MAX_REJECTION_KINDS = 200
+#: noise densities of logged autopilot IMU samples (accel m/s^2/sqrt(Hz), gyro rad/s/sqrt(Hz)):
+#: decimated (~50 Hz) low-passed samples of a vibrating airframe; measured on log171 in flight
+#: from sample-to-sample differences, 0.04 and 0.036 (docs/analyze.md)
+LOGGED_IMU_NOISE = (0.05, 0.03)
+#: autopilot parameters holding the GNSS receiver delay in ms, in order of preference
+GNSS_DELAY_PARAMS = ("GPS_DELAY_MS", "EK3_GPS_DELAY", "EK2_GPS_DELAY", "EKF_POS_DELAY")
+#: messages read from pymavlink per batch while its console output is captured
+_BATCH = 512
+
+log = logging.getLogger("runwaynav.logs")
 
 
 @dataclass(frozen=True)
@@ -121,6 +146,15 @@ class MavlinkLogReport:
     rejected: Counter = field(default_factory=Counter)
     warnings: list[str] = field(default_factory=list)
     messages: int = 0
+    #: time events beyond :data:`MAX_TIME_EVENTS`, counted by kind (a live link runs for hours)
+    time_events_dropped: Counter = field(default_factory=Counter)
+
+    def add_event(self, event: TimeEvent) -> None:
+        """Keep ``event`` (the first :data:`MAX_TIME_EVENTS`), else only count it."""
+        if len(self.time_events) < MAX_TIME_EVENTS:
+            self.time_events.append(event)
+        else:
+            self.time_events_dropped[event.kind] += 1
 
 
 class _BootClock:
@@ -153,16 +187,16 @@ class _BootClock:
                     offset = (self.segments[seg - 1] + wrap_ns) if wrapped else (
                         self.max_out_ns - raw_ns + _MS)
                     self.segments.append(offset)
-                    self.report.time_events.append(TimeEvent(
+                    self.report.add_event(TimeEvent(
                         "wrap" if wrapped else "reboot", stream, self.max_out_ns, step / 1e9,
                         f"{stream} time went from {last / 1e9:.3f} s to {raw_ns / 1e9:.3f} s"))
                 self.stream_seg[stream] = seg
             elif step < 0:
-                self.report.time_events.append(TimeEvent(
+                self.report.add_event(TimeEvent(
                     "backwards", stream, raw_ns + self.segments[seg], step / 1e9,
                     f"{stream} time stepped back {-step / 1e6:.1f} ms"))
             elif step > self.gap_ns:
-                self.report.time_events.append(TimeEvent(
+                self.report.add_event(TimeEvent(
                     "gap", stream, last + self.segments[seg], step / 1e9,
                     f"no {stream} for {step / 1e9:.2f} s"))
         self.stream_last_raw[stream] = raw_ns
@@ -218,22 +252,39 @@ class MavlinkDecoder:
         report.messages += 1
         mtype = msg.get_type()
         if mtype == "BAD_DATA":
-            reason = getattr(msg, "reason", "") or "bad data"
-            report.rejected[f"malformed packet ({reason.split(':')[0]})"] += 1
+            # one kind per reason: "invalid MAVLink CRC in msgID 26 0x887b should be 0x777b"
+            # is counted as "invalid MAVLink CRC in msgID 26" (a noisy radio sends thousands)
+            reason = (getattr(msg, "reason", "") or "bad data").split(":")[0].split(" 0x")[0]
+            self._count(f"malformed packet ({reason.strip()[:80]})")
             return []
         fn = self._map.get(mtype)
         if fn is None:
+            if mtype.startswith("UNKNOWN_"):  # an id the dialect does not know: cannot decode
+                self._count("unknown message id (not in the MAVLink dialect)")
             return []
         try:
             return fn(msg, self.state)
         except (ValueError, TypeError, AttributeError, OverflowError) as exc:
-            report.rejected[f"{mtype}: {type(exc).__name__}: {exc}"[:120]] += 1
+            self._count(f"{mtype}: {type(exc).__name__}: {exc}"[:120],
+                        f"{mtype}: {type(exc).__name__} (more reasons not kept)")
             return []
+
+    def _count(self, reason: str, overflow: str = "other reasons (not kept)") -> None:
+        """Count a rejection; past :data:`MAX_REJECTION_KINDS` reasons, new ones go under
+        ``overflow`` so that a long live session cannot grow the report without bound."""
+        rejected = self.report.rejected
+        if reason not in rejected and len(rejected) >= MAX_REJECTION_KINDS:
+            reason = overflow
+        rejected[reason] += 1
 
     def finish(self) -> list[Record]:
         """Records held back until the end; completes the report's warnings."""
         state, report = self.state, self.report
-        out = self._flush(state)
+        try:  # a held-back message (a GPS waiting for its GPA) can be as damaged as any other
+            out = self._flush(state)
+        except (ValueError, TypeError, AttributeError, OverflowError) as exc:
+            self._count(f"held-back message: {type(exc).__name__}: {exc}"[:120])
+            out = []
         self._saturated = int(state.get("saturated", 0))
         for mtype, n in state.get("no_origin", {}).items():
             report.warnings.append(
@@ -241,6 +292,57 @@ class MavlinkDecoder:
                 "latitude/longitude are NaN, positions only relative to the origin")
         self._finish_report(report)
         return out
+
+    def metadata(self, records: list[Record]) -> dict[str, str]:
+        """What a consumer needs that the log implies, as string metadata (``docs/analyze.md``).
+
+        * ``imu_grade`` ``consumer`` and ``imu_accel_noise_density`` / ``imu_gyro_noise_density``
+          (:data:`LOGGED_IMU_NOISE`): an autopilot logs decimated, filtered MEMS samples of a
+          vibrating airframe, not the delta angles/velocities of the sensor;
+        * ``gnss_latency_ms``: the autopilot's own GNSS delay parameter (:data:`GNSS_DELAY_PARAMS`)
+          when the log has one (``gnss_latency_source`` names it); ``gnss_latency_applied_ms`` is
+          what this decoder already subtracted from the fix times;
+        * ``baro_qnh_reference_hpa``: the QNH that puts the pressure at the first 3-D GNSS fix at
+          that fix's AMSL height (``baro_reference`` says from what); the stand-in site runway is
+          anchored at the same fix, so the baro altitude above it starts at 0;
+        * ``gnss_geoid_undulation_m`` when the log carries it (GPA ``Und``);
+        * ``autopilot_home`` / ``autopilot_origin``: ``lat,lon,alt`` (deg, deg, m AMSL) of the
+          home position (DataFlash CMD 0, HOME_POSITION) and of the EKF origin (ORGN,
+          GPS_GLOBAL_ORIGIN). ArduPilot's legacy EKF (``EKF1``) positions are relative to home.
+        """
+        state = self.state
+        meta = {"log_format": self.FORMAT, "imu_grade": "consumer",
+                "imu_accel_noise_density": f"{LOGGED_IMU_NOISE[0]:g}",
+                "imu_gyro_noise_density": f"{LOGGED_IMU_NOISE[1]:g}",
+                "gnss_latency_applied_ms": f"{self.gnss_latency_ns / _MS:g}"}
+        params: dict[str, float] = state.get("params", {})
+        for name in GNSS_DELAY_PARAMS:
+            value = params.get(name)
+            if value is not None and math.isfinite(value) and 0 < value <= 5000:
+                meta["gnss_latency_ms"] = f"{value:g}"
+                meta["gnss_latency_source"] = f"log parameter {name}"
+                break
+        und = state.get("undulation_m")
+        if und is not None:
+            meta["gnss_geoid_undulation_m"] = f"{und:.3f}"
+        fix = next((r for r in records if isinstance(r, GnssFix)
+                    and r.fix_type >= GnssFixType.FIX_3D), None)
+        baro = [r for r in records if isinstance(r, BaroSample)]
+        if fix is not None and baro:
+            near = min(baro, key=lambda b: abs(b.t_ns - fix.t_ns))
+            if abs(near.t_ns - fix.t_ns) <= 1_000_000_000:
+                h_amsl = fix.height_m - (und or 0.0)
+                qnh_pa = near.pressure_pa / float(atmosphere.pressure_pa(h_amsl, 1.0))
+                if 50_000.0 < qnh_pa < 120_000.0:
+                    meta["baro_qnh_reference_hpa"] = f"{qnh_pa / 100.0:.3f}"
+                    meta["baro_reference"] = (
+                        f"pressure {near.pressure_pa:.1f} Pa at t = {near.t_ns / 1e9:.3f} s is the "
+                        f"first 3-D GNSS fix's height, {h_amsl:.2f} m AMSL")
+        for key in ("home", "origin"):
+            value = state.get(f"{key}_llh")
+            if value is not None:
+                meta[f"autopilot_{key}"] = ",".join(f"{v:.8f}" for v in value)
+        return meta
 
     def _finish_report(self, rep: MavlinkLogReport) -> None:
         imu = rep.used.get("ImuSample")
@@ -259,8 +361,12 @@ class MavlinkDecoder:
         if self._saturated:
             rep.warnings.append(f"{self._saturated} IMU sample(s) at full scale (2000 deg/s or "
                                 "16 g): saturated, kept")
+        if rep.time_events_dropped:
+            rep.warnings.append(f"{sum(rep.time_events_dropped.values())} more time events not "
+                                f"kept (beyond {MAX_TIME_EVENTS}): "
+                                f"{dict(rep.time_events_dropped)}")
         for kind in ("reboot", "wrap"):
-            n = sum(e.kind == kind for e in rep.time_events)
+            n = sum(e.kind == kind for e in rep.time_events) + rep.time_events_dropped[kind]
             if n:
                 rep.warnings.append(f"{n} clock {kind}(s): timeline continued across them")
 
@@ -350,6 +456,19 @@ class MavlinkDecoder:
     def _set_origin(self, state: dict[str, Any], lat: float, lon: float, alt: float) -> None:
         if _finite(lat, lon, alt) and not (lat == 0 and lon == 0) and abs(lat) <= 90:
             state["origin"] = LocalFrame(float(lat), float(lon), float(alt))
+            state["origin_llh"] = (float(lat), float(lon), float(alt))
+
+    @staticmethod
+    def _set_home(state: dict[str, Any], lat: float, lon: float, alt: float) -> None:
+        if _finite(lat, lon, alt) and not (lat == 0 and lon == 0) and abs(lat) <= 90:
+            state["home_llh"] = (float(lat), float(lon), float(alt))
+
+    @staticmethod
+    def _set_param(state: dict[str, Any], name: Any, value: Any) -> None:
+        if isinstance(name, bytes):
+            name = name.decode("ascii", "replace")
+        if isinstance(name, str) and isinstance(value, (int, float)):
+            state.setdefault("params", {})[name.rstrip("\x00")] = float(value)
 
     def _camera(self, state: dict[str, Any], mtype: str, t_ns: int, seq: int) -> list[Record]:
         if not self._stream(state, "CameraExposure", mtype, t_ns):
@@ -394,6 +513,79 @@ class TelemetryDecoder(MavlinkDecoder):
             state["report"].rejected[f"{stream}: no sender time and no clock reference yet"] += 1
             return None
         return max(int(recv * 1e9) - off, 0)
+
+    # --- the runwaynav vision sensor (datasets.vision_mavlink, docs/formats/vision-sensor.md) --
+    #: frames whose parts (trigger time, key features, pose) wait for the rest, per decoder
+    VISION_PENDING = 64
+
+    @staticmethod
+    def _sender(msg: Any) -> tuple[int, int]:
+        try:
+            return int(msg.get_srcSystem()), int(msg.get_srcComponent())
+        except (AttributeError, TypeError):
+            return 0, 0
+
+    def _vision_trigger(self, msg: Any, state: dict[str, Any], t_ns: int) -> None:
+        """Remember the exposure time of (sender, seq) for the vision fix that follows."""
+        trig = state.setdefault("vision_triggers", {})  # (sender, seq) -> (time_usec, t_ns)
+        trig[(self._sender(msg), int(msg.seq))] = (int(msg.time_usec), t_ns)
+        while len(trig) > self.VISION_PENDING:
+            del trig[next(iter(trig))]
+
+    def _vision_mappers(self) -> dict[str, Callable[[Any, dict[str, Any]], list[Record]]]:
+        """RWN_KEY arrays and ODOMETRY / VISION_POSITION_ESTIMATE poses of one sender and
+        exposure time pair into a VisionFix; its time is the CAMERA_TRIGGER's of the same seq."""
+
+        def fix(state: dict[str, Any], sender: tuple[int, int], parts: dict) -> list[Record]:
+            key, (pose, mtype) = parts["key"][0], parts["pose"]
+            trig = state.get("vision_triggers", {}).get((sender, key.frame_id))
+            if trig is not None and trig[0] != key.time_usec:
+                return self._reject(state, f"{_vm.KEY_ARRAY_NAME}: frame {key.frame_id} exposure "
+                                    "time differs from its CAMERA_TRIGGER")
+            if trig is not None:
+                t = trig[1]
+            elif key.time_usec > 0:  # the trigger was lost: the same sender clock
+                t = state["clock"].to_ns(_vm.KEY_ARRAY_NAME, key.time_usec * _US)
+            else:
+                return self._reject(state, f"{_vm.KEY_ARRAY_NAME}: no exposure time")
+            if not self._stream(state, "VisionFix", mtype, t):
+                return []
+            return [_vm.vision_fix(pose, key, t, self.camera_name)]
+
+        def part(msg: Any, state: dict[str, Any], kind: str, value: Any) -> list[Record]:
+            pending = state.setdefault("vision_parts", {})  # (sender, time_usec) -> parts
+            sender = self._sender(msg)
+            slot = pending.setdefault((sender, value.time_usec), {})
+            if kind in slot:
+                return self._reject(state, f"{msg.get_type()}: second {kind} for one frame")
+            slot[kind] = (value, msg.get_type())
+            if "key" in slot and "pose" in slot:
+                del pending[(sender, value.time_usec)]
+                return fix(state, sender, slot)
+            while len(pending) > self.VISION_PENDING:
+                old = pending.pop(next(iter(pending)))
+                missing = "pose" if "key" in old else _vm.KEY_ARRAY_NAME
+                self._reject(state, f"vision fix incomplete: its {missing} never arrived")
+            return []
+
+        def key(msg: Any, state: dict[str, Any]) -> list[Record]:
+            if not _vm.is_key_message(msg):
+                return []  # somebody else's debug array
+            return part(msg, state, "key", _vm.decode_key(msg))
+
+        def odometry(msg: Any, state: dict[str, Any]) -> list[Record]:
+            if not _vm.is_vision_odometry(msg):  # an autopilot's or runwaynav live's estimate
+                name = "ODOMETRY (not runwaynav vision)"
+                state["report"].streams.setdefault(name, StreamStats()).add(
+                    int(msg.time_usec) * _US)
+                return []
+            return part(msg, state, "pose", _vm.decode_odometry(msg))
+
+        def vision_position(msg: Any, state: dict[str, Any]) -> list[Record]:
+            return part(msg, state, "pose", _vm.decode_vision_position_estimate(msg))
+
+        return {"DEBUG_FLOAT_ARRAY": key, "ODOMETRY": odometry,
+                "VISION_POSITION_ESTIMATE": vision_position}
 
     def _mappers(self) -> dict[str, Callable[[Any, dict[str, Any]], list[Record]]]:
         def scaled_imu(msg: Any, state: dict[str, Any]) -> list[Record]:
@@ -455,6 +647,7 @@ class TelemetryDecoder(MavlinkDecoder):
             t = self._time(msg, state, "CAMERA_TRIGGER")
             if t is None:
                 return []
+            self._vision_trigger(msg, state, t)
             return self._camera(state, "CAMERA_TRIGGER", t, msg.seq)
 
         def clock_only(msg: Any, state: dict[str, Any]) -> list[Record]:
@@ -500,10 +693,21 @@ class TelemetryDecoder(MavlinkDecoder):
             "GLOBAL_POSITION_INT": global_position, "AHRS2": ahrs, "AHRS3": ahrs,
             "GPS_GLOBAL_ORIGIN": origin, "LOCAL_POSITION_NED": local_position,
         }
+        m.update(self._vision_mappers())
         for name in ("SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3", "RAW_IMU"):
             m[name] = scaled_imu
         for name in ("SCALED_PRESSURE", "SCALED_PRESSURE2", "SCALED_PRESSURE3"):
             m[name] = pressure
+
+        def param_value(msg: Any, state: dict[str, Any]) -> list[Record]:
+            self._set_param(state, msg.param_id, msg.param_value)
+            return []
+
+        def home_position(msg: Any, state: dict[str, Any]) -> list[Record]:
+            self._set_home(state, msg.latitude / 1e7, msg.longitude / 1e7, msg.altitude / 1000.0)
+            return []
+
+        m["PARAM_VALUE"], m["HOME_POSITION"] = param_value, home_position
         return m
 
 
@@ -559,6 +763,8 @@ class DataflashDecoder(MavlinkDecoder):
         def gps_record(msg: Any, acc: Any | None, state: dict[str, Any], t: int) -> list[Record]:
             und = getattr(acc, "Und", None) if acc is not None else None
             height = msg.Alt + und if und is not None else msg.Alt
+            if und is not None and _finite(und):
+                state.setdefault("undulation_m", float(und))
             crs = math.radians(msg.GCrs)
             v = (msg.Spd * math.cos(crs), msg.Spd * math.sin(crs), msg.VZ)
             hdop = getattr(msg, "HDop", float("nan"))
@@ -633,11 +839,20 @@ class DataflashDecoder(MavlinkDecoder):
                 self._set_origin(state, msg.Lat, msg.Lng, msg.Alt)
             return []
 
+        def parm(msg: Any, state: dict[str, Any]) -> list[Record]:
+            self._set_param(state, msg.Name, msg.Value)
+            return []
+
+        def cmd(msg: Any, state: dict[str, Any]) -> list[Record]:
+            if int(getattr(msg, "CNum", -1)) == 0:  # mission item 0 is home
+                self._set_home(state, msg.Lat, msg.Lng, msg.Alt)
+            return []
+
         self._flush = flush
         m: dict[str, Callable[[Any, dict[str, Any]], list[Record]]] = {
             "IMU": imu, "BARO": baro, "GPA": gpa, "GPS": gps, "CAM": cam, "TRIG": cam,
             "XKF1": ekf, "NKF1": ekf, "EKF1": ekf, "POS": pos, "AHR2": ahr2, "ATT": att,
-            "ORGN": orgn}
+            "ORGN": orgn, "PARM": parm, "CMD": cmd}
         for name in ("IMU2", "IMU3", "BAR2", "BAR3", "GPS2"):  # older logs' secondary sensors
             m[name] = count_only
         return m
@@ -665,6 +880,8 @@ class MavlinkLogReader(LogReader):
         self._report: MavlinkLogReport | None = None
         self._records: list[Record] | None = None
         self._problem: DatasetError | None = None
+        self._metadata: dict[str, str] = {}
+        self._damage = _Damage()
 
     def _messages(self) -> Iterator[Any]:
         raise NotImplementedError
@@ -680,6 +897,12 @@ class MavlinkLogReader(LogReader):
             raise DatasetError(self._problem.path, self._problem.reason, self._problem.offset,
                                partial=[r for r in self._records
                                         if types is None or isinstance(r, types)])
+
+    @property
+    def metadata(self) -> dict[str, str]:
+        """Defaults the log implies for its consumers (:meth:`MavlinkDecoder.metadata`)."""
+        self._load()
+        return dict(self._metadata)
 
     def report(self) -> MavlinkLogReport:
         """What was found while reading (streams, time events, rejections, warnings)."""
@@ -702,6 +925,7 @@ class MavlinkLogReader(LogReader):
             return
         decoder = self.DECODER(**self._options)
         self._report = decoder.report
+        self._damage = _Damage()
         out: list[Record] = []
         try:
             for msg in self._messages():
@@ -712,6 +936,8 @@ class MavlinkLogReader(LogReader):
             self._problem = DatasetError(self.path, f"cannot parse past message "
                                          f"{decoder.report.messages}: {type(exc).__name__}: {exc}")
         out.extend(decoder.finish())
+        self._metadata = decoder.metadata(out)
+        self._damage.into(decoder.report, self.path)
         out.sort(key=lambda r: (getattr(r, "arrival_t_ns", r.t_ns), r.t_ns))
         self._records = out
 
@@ -724,17 +950,23 @@ class TlogReader(MavlinkLogReader):
     def _messages(self) -> Iterator[Any]:
         from pymavlink import mavutil
 
-        conn = mavutil.mavlink_connection(str(self.path), robust_parsing=True, notimestamps=False)
+        # mavlogfile streams the packets; mavlink_connection would pick mavmmaplog, whose index
+        # pass at open raises AttributeError on a file truncated inside a packet
+        conn = mavutil.mavlogfile(str(self.path), robust_parsing=True, notimestamps=False)
         size = os.path.getsize(self.path)
         try:
             pos = -1
+            end = 0  # where the last whole packet (good or bad) ended
             while True:
                 msg = conn.recv_msg()
                 if msg is not None:
+                    end = conn.f.tell()
                     yield msg
                     continue
                 here = conn.f.tell()
                 if here >= size or here == pos:  # end of file, or no progress: stop
+                    if end < size:  # a time stamp or packet cut short
+                        self._damage.tail(end, size - end)
                     return
                 pos = here
         finally:
@@ -753,15 +985,226 @@ class DataflashReader(MavlinkLogReader):
         if head != DATAFLASH_MAGIC:
             raise DatasetError(self.path, f"not a DataFlash log (starts with {head!r}, expected "
                                f"{DATAFLASH_MAGIC!r})", offset=0)
-        reader = DFReader.DFReader_binary(str(self.path), zero_time_base=True)
+        damage = self._damage
+
+        def open_reader(path: Path) -> Any:
+            with damage.console(native=True):  # pymavlink prints what it skips: count it
+                return DFReader.DFReader_binary(str(path), zero_time_base=True)
+
         try:
-            while True:
-                msg = reader.recv_msg()
-                if msg is None:
-                    return
-                yield msg
+            reader = open_reader(self.path)
+        except Exception:  # its index pass stops at a FMT (or FMTU) it cannot use
+            reader = None
+            for repair in (_without_bad_fmts, _readable_prefix):  # drop them, else cut there
+                n_bad = len(damage.bad_formats)
+                copy = repair(self.path, damage, open_reader)
+                if copy is None:
+                    continue
+                try:
+                    reader = open_reader(copy)
+                    break
+                except Exception:  # this repair did not do: forget what it noted
+                    del damage.bad_formats[n_bad:]
+                    damage.cut_at = None
+                    continue
+                finally:
+                    copy.unlink()  # the reader keeps its mapping of the file
+            if reader is None:
+                raise
+        try:
+            ended = False
+            while not ended:
+                batch = []
+                with damage.console():
+                    for _ in range(_BATCH):
+                        start = reader.offset
+                        msg = reader.recv_msg()
+                        if msg is None:
+                            ended = True
+                            break
+                        if reader.offset <= start:  # a FMT declaring < 3 bytes: pymavlink would
+                            damage.skipped(start, 1)  # return this message forever; step past
+                            reader.offset = start + 1
+                            reader.remaining = reader.data_len - reader.offset
+                            continue
+                        skipped = reader.offset - start - msg.fmt.len
+                        if skipped > 0:  # bytes between records that are not a record
+                            damage.skipped(start, skipped)
+                        batch.append(msg)
+                yield from batch
+            left = reader.data_len - reader.offset
+            if left > 0:
+                damage.tail(reader.offset, left)
         finally:
             reader.close()
+
+
+def _dataflash_boundaries(data: bytes) -> list[int]:
+    """Offsets where a DataFlash record starts, walking the FMT-declared lengths from the start
+    until the framing breaks."""
+    lengths = {0x80: 89}
+    out, off = [0], 0
+    while off + 3 <= len(data) and data[off:off + 2] == DATAFLASH_MAGIC:
+        size = lengths.get(data[off + 2])
+        if size is None or size < 3 or off + size > len(data):
+            break
+        if data[off + 2] == 0x80 and size >= 5:
+            lengths[data[off + 3]] = data[off + 4]
+        off += size
+        out.append(off)
+    return out
+
+
+def _temp_copy(data: bytes) -> Path:
+    import tempfile
+
+    with tempfile.NamedTemporaryFile(prefix="runwaynav-", suffix=".bin", delete=False) as fh:
+        fh.write(data)
+    return Path(fh.name)
+
+
+def _readable_prefix(path: Path, damage: "_Damage", open_reader: Callable[[Path], Any]) -> Path | None:
+    """A temporary copy of the longest whole-record prefix pymavlink can open (binary search
+    over the record boundaries); None if there is none. The rest is counted as unreadable."""
+    data = path.read_bytes()
+    bounds = _dataflash_boundaries(data)
+
+    def opens(end: int) -> bool:
+        copy = _temp_copy(data[:end])
+        try:
+            open_reader(copy).close()
+            return True
+        except Exception:
+            return False
+        finally:
+            copy.unlink()
+
+    lo, hi = 0, len(bounds) - 1  # bounds[lo] opens (0: nothing), bounds[hi + 1:] do not
+    while lo < hi:
+        mid = (lo + hi + 1) // 2
+        if opens(bounds[mid]):
+            lo = mid
+        else:
+            hi = mid - 1
+    if lo == 0:
+        return None
+    damage.unreadable(bounds[lo], len(data) - bounds[lo])
+    return _temp_copy(data[:bounds[lo]])
+
+
+def _without_bad_fmts(path: Path, damage: "_Damage", open_reader: Any = None) -> Path | None:
+    """A temporary copy of a DataFlash log whose FMT records pymavlink cannot build (a format
+    character it does not know, undecodable text) have their header erased, so it skips them
+    (and the messages they describe) as damaged bytes; None if there are none."""
+    from pymavlink import DFReader
+
+    data = bytearray(path.read_bytes())
+    bad = []
+    start = data.find(DATAFLASH_MAGIC + b"\x80")
+    while start != -1 and start + 89 <= len(data):
+        body = bytes(data[start + 3:start + 89])
+        try:
+            with damage.console():
+                f = DFReader.DFFormat(body[0], DFReader.null_term(body[2:6]), body[1],
+                                      DFReader.null_term(body[6:22]),
+                                      DFReader.null_term(body[22:86]))
+            if len(f.columns) != len(f.msg_mults):  # FMTU processing would index past it
+                raise ValueError("columns do not match the format")
+        except Exception:
+            bad.append(start)
+        start = data.find(DATAFLASH_MAGIC + b"\x80", start + 1)
+    if not bad:
+        return None
+    for off in bad:
+        data[off:off + 2] = b"\0\0"
+        damage.bad_format(off)
+    return _temp_copy(bytes(data))
+
+
+class _Damage:
+    """Byte-level damage a reader stepped over: resynchronisations, an incomplete last record and
+    pymavlink's console messages (captured, so they neither clutter the output nor go uncounted).
+    """
+
+    def __init__(self) -> None:
+        self.skips: list[tuple[int, int]] = []  # (offset, bytes)
+        self.tail_at: tuple[int, int] | None = None  # (offset, bytes)
+        self.bad_formats: list[int] = []  # offsets of FMT records dropped
+        self.cut_at: tuple[int, int] | None = None  # (offset, bytes) pymavlink cannot index
+        self.noise = io.StringIO()
+
+    @contextlib.contextmanager
+    def console(self, native: bool = False) -> Iterator[None]:
+        """Capture pymavlink's prints; ``native`` also captures file descriptor 2, where its
+        compiled DataFlash indexer prints one line per damaged byte."""
+        with contextlib.ExitStack() as stack:
+            if native:
+                stack.enter_context(self._native_stderr())
+            stack.enter_context(contextlib.redirect_stdout(self.noise))
+            stack.enter_context(contextlib.redirect_stderr(self.noise))
+            yield
+
+    @contextlib.contextmanager
+    def _native_stderr(self) -> Iterator[None]:
+        import tempfile
+
+        try:
+            saved = os.dup(2)
+        except OSError:  # no standard error to capture
+            yield
+            return
+        with tempfile.TemporaryFile() as tmp:
+            os.dup2(tmp.fileno(), 2)
+            try:
+                yield
+            finally:
+                os.dup2(saved, 2)
+                os.close(saved)
+                tmp.seek(0)
+                self.noise.write(tmp.read(1 << 20).decode("utf-8", "replace"))
+
+    def skipped(self, offset: int, n: int) -> None:
+        self.skips.append((offset, n))
+
+    def tail(self, offset: int, n: int) -> None:
+        self.tail_at = (offset, n)
+
+    def bad_format(self, offset: int) -> None:
+        self.bad_formats.append(offset)
+
+    def unreadable(self, offset: int, n: int) -> None:
+        self.cut_at = (offset, n)
+
+    def into(self, report: MavlinkLogReport, path: Path) -> None:
+        """Count what was found as rejections and say it in the report's warnings (and log)."""
+        found: list[str] = []
+        if self.skips:
+            report.rejected["damaged bytes skipped (parser resynchronised)"] += len(self.skips)
+            total = sum(n for _, n in self.skips)
+            found.append(f"{total} damaged byte(s) skipped at {len(self.skips)} place(s), the "
+                         f"first at offset {self.skips[0][0]}")
+        if self.bad_formats:
+            report.rejected["unusable FMT record (its messages skipped)"] += len(self.bad_formats)
+            found.append(f"{len(self.bad_formats)} damaged FMT record(s) dropped (the first at "
+                         f"offset {self.bad_formats[0]}): the messages they describe are skipped")
+        if self.cut_at is not None:
+            off, n = self.cut_at
+            report.rejected["unreadable after damage (file read up to it)"] += 1
+            found.append(f"pymavlink cannot index past offset {off} (damaged FMT/FMTU records): "
+                         f"the last {n} byte(s) were not read")
+        if self.tail_at is not None:
+            report.rejected["incomplete record at the end of the file"] += 1
+            off, n = self.tail_at
+            found.append(f"the last {n} byte(s) (from offset {off}) are not a complete record: "
+                         "the file is truncated or its end is damaged")
+        lines = [ln for ln in self.noise.getvalue().splitlines() if ln.strip()]
+        if lines:
+            found.append(f"pymavlink reported {len(lines)} parse problem(s), the first: "
+                         f"{lines[0][:120]!r}")
+        for text in found:
+            report.warnings.append(text)
+            log.info("%s: %s", path, text)
+
 
 def is_dataflash(head: bytes) -> bool:
     """DataFlash logs start with the record header 0xA3 0x95 of their first FMT record."""
