@@ -11,6 +11,7 @@ BENCHMARKS = {
     "fusion": "benchmarks.bench_fusion",
     "fusion_soak": "benchmarks.bench_fusion_soak",
     "campaign": "benchmarks.bench_campaign",
+    "camera": "benchmarks.bench_camera",
 }
 
 
