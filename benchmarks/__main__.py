@@ -12,6 +12,7 @@ BENCHMARKS = {
     "fusion_soak": "benchmarks.bench_fusion_soak",
     "campaign": "benchmarks.bench_campaign",
     "camera": "benchmarks.bench_camera",
+    "replay_log": "benchmarks.bench_replay_log",
 }
 
 

@@ -9,12 +9,16 @@ One place decides it, for ``replay``, ``analyze`` and ``live``:
    entries;
 4. else (a MAVLink log of a flight that knows no runway) a stand-in
    :func:`datasets.runway.site_runway` at the first 3-D GNSS fix: the local frame is anchored
-   there and nothing runway-specific (ILS, vision) can be fused.
+   there and nothing runway-specific (ILS, vision) can be fused. Its elevation is the fix's
+   height; with the metadata's ``gnss_geoid_undulation_m`` (the fix heights are then
+   ellipsoidal) the elevation is AMSL and the undulation is the runway's, so the barometric
+   reference of the log (``baro_qnh_reference_hpa``, at the same fix) puts the site at 0 m.
 """
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 from datasets.camera import Camera, load_camera
@@ -104,4 +108,11 @@ def rig_for_log(metadata: Mapping[str, str], records: Iterable[Any] = (), runway
     t_s = fix.t_ns / 1e9
     note = (f"no runway: local frame at the first 3-D GNSS fix ({fix.lat_deg:.7f}, "
             f"{fix.lon_deg:.7f}, {fix.height_m:.1f} m) at t = {t_s:.3f} s; ILS and vision not fused")
-    return Rig(site_runway(fix.lat_deg, fix.lon_deg, fix.height_m), given_cams, note, site=True)
+    site = site_runway(fix.lat_deg, fix.lon_deg, fix.height_m)
+    try:
+        und = float(metadata.get("gnss_geoid_undulation_m", "nan"))
+    except ValueError:
+        und = math.nan
+    if math.isfinite(und) and abs(und) < 200.0:
+        site = replace(site, elevation_m=fix.height_m - und, geoid_undulation_m=und)
+    return Rig(site, given_cams, note, site=True)

@@ -1,0 +1,75 @@
+"""Replay of a real DataFlash log (``python -m benchmarks replay_log``): real-time factors.
+
+The ArduCopter log ``dronekit_la_testdata_log171.bin`` (242.6 s of IMU at 49 Hz, GPS 4.9 Hz,
+baro 9.8 Hz; ``/work/shared/data/flightlogs``, see its ``SOURCES.md``) is read and replayed
+as ``runwaynav replay`` does (log defaults, GNSS latency, site runway), in this process:
+
+* read: CPU time of ``open_log(...).read_all()`` (pymavlink parsing and decoding);
+* the factor-graph filter and the EKF baseline: log duration / process CPU time of the pushes
+  (the real-time factor; CPU time because the machine is shared), and the fused counts;
+* a baseline in the same process: GTSAM preintegration of the same IMU samples alone, so the
+  ratio filter / preintegration can be compared across machines.
+
+The issue's target is a replay at >= 100x real time.
+"""
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+import gtsam
+import numpy as np
+
+LOG171 = Path(__file__).resolve().parents[2] / "shared" / "data" / "flightlogs" / \
+    "dronekit_la_testdata_log171.bin"
+
+
+def _log_path() -> Path:
+    return Path(os.environ.get("RUNWAYNAV_LOG171", LOG171))
+
+
+def main() -> None:
+    from datasets.records import ImuSample
+    from fusion.options import FusionOptions
+    from runwaynav.commands import replay
+    from runwaynav.rig import rig_for_log
+
+    path = _log_path()
+    if not path.is_file():
+        print(f"replay_log: {path} not found (set RUNWAYNAV_LOG171); skipped")
+        return
+    c0 = time.process_time()
+    log = replay.load_log(path)
+    read_cpu = time.process_time() - c0
+    options, _ = replay.options_for_log(FusionOptions(), log.metadata, profile=True)
+    rig = rig_for_log(log.metadata, log.records)
+    inputs = replay.filter_inputs(log.records)
+    duration = replay.imu_duration_s(inputs)
+    imu = [r for r in inputs if isinstance(r, ImuSample)]
+
+    p = gtsam.PreintegrationParams.MakeSharedD(9.80)
+    c0 = time.process_time()
+    pim = gtsam.PreintegratedImuMeasurements(p, gtsam.imuBias.ConstantBias())
+    for a, b in zip(imu, imu[1:]):
+        pim.integrateMeasurement(a.f_BinB_mps2, a.omega_BinB_radps, (b.t_ns - a.t_ns) / 1e9)
+    base_cpu = max(time.process_time() - c0, 1e-9)
+
+    print(f"replay_log: {path.name}, {duration:.1f} s of IMU ({len(imu)} samples), "
+          f"{len(inputs)} records")
+    print(f"  read (open_log + decode)   {read_cpu:6.2f} s CPU  ({duration / read_cpu:6.1f}x real time)")
+    print(f"  preintegration baseline    {base_cpu:6.3f} s CPU")
+    for est in ("graph", "ekf"):
+        filt = replay.make_filter(est, options, rig.runway, log.metadata, rig.cameras)
+        run = replay.run_filter(filt, inputs, f"bench {est}")
+        counts = replay.measurement_counts(run.outputs)
+        fused = ", ".join(f"{k} {v['fused']}" for k, v in counts.items() if v["fused"])
+        print(f"  {est:<6} filter CPU {run.cpu_s:6.2f} s: {duration / run.cpu_s:6.1f}x real time "
+              f"(with the read {duration / (run.cpu_s + read_cpu):6.1f}x), "
+              f"{run.cpu_s / base_cpu:7.0f}x the preintegration; update ms median "
+              f"{np.median(getattr(filt, 'update_ms', None) or run.push_ms['other']):.2f}; "
+              f"fused {fused}")
+
+
+if __name__ == "__main__":
+    main()
