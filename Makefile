@@ -11,6 +11,9 @@ $(STAMP): pyproject.toml
 	  echo "'$(PYTHON) -m venv' failed: on Debian/Ubuntu install python3.11-venv"; exit 1; }
 	$(VENV)/bin/python -m pip install --quiet --upgrade pip
 	$(VENV)/bin/python -m pip install --quiet -e ".[test]"
+	# MAVProxy as a real router for tests/test_live.py, without its GUI dependencies (see the
+	# test extra in pyproject.toml)
+	$(VENV)/bin/python -m pip install --quiet --no-deps "mavproxy==1.8.75"
 	@touch $(STAMP)
 
 venv: $(STAMP)

@@ -11,8 +11,9 @@ BENCHMARKS = {
     "fusion": "benchmarks.bench_fusion",
     "fusion_soak": "benchmarks.bench_fusion_soak",
     "campaign": "benchmarks.bench_campaign",
-    "camera": "benchmarks.bench_camera",
     "replay_log": "benchmarks.bench_replay_log",
+    "camera": "benchmarks.bench_camera",
+    "live": "benchmarks.bench_live",
 }
 
 

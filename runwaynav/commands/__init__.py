@@ -10,7 +10,7 @@ import sys
 #: modules of this package, in the order ``runwaynav --help`` lists them
 COMMANDS: tuple[str, ...] = (
     "demo", "simulate", "inspect", "list", "render", "detect", "evaluate_vision", "replay",
-    "analyze", "experiment", "vision_sensor",
+    "analyze", "experiment", "live", "vision_sensor",
 )
 
 
