@@ -18,6 +18,10 @@ from datasets.errors import ConfigError
 
 M = TypeVar("M", bound=pydantic.BaseModel)
 
+#: Largest configuration file read, bytes (the built-ins are a few kB): a bigger file is refused
+#: before it is read, so a wrong path cannot exhaust memory.
+MAX_CONFIG_BYTES = 4 * 1024 * 1024
+
 
 class Schema(pydantic.BaseModel):
     """Base of every file schema: frozen, strict about unknown keys, no silent int->str coercion."""
@@ -48,6 +52,10 @@ def resolve(kind: str, name_or_path: str | Path) -> tuple[str, dict[str, Any]]:
         known = ", ".join(builtin_names(kind)) or "none"
         raise ConfigError(text, "", f"no such file, and not a built-in {kind} (built-ins: {known})")
     try:
+        size = path.stat().st_size
+        if size > MAX_CONFIG_BYTES:
+            raise ConfigError(path, "", f"{size} bytes: too large for a {kind or 'configuration'} "
+                              f"file (at most {MAX_CONFIG_BYTES} bytes); is this a TOML file?")
         raw = path.read_bytes()
     except OSError as exc:
         raise ConfigError(path, "", f"cannot read: {exc.strerror or exc}") from exc
@@ -63,6 +71,9 @@ def _parse(source: str, body: str) -> dict[str, Any]:
         return tomllib.loads(body)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(source, "", f"invalid TOML: {exc}") from exc
+    except RecursionError:  # tomllib recurses once per nested array / inline table
+        raise ConfigError(source, "", "invalid TOML: arrays or inline tables nested too deeply "
+                          "(no runwaynav file nests more than a few levels)") from None
 
 
 def validate(schema: type[M], source: str, table: Any, prefix: str = "") -> M:

@@ -2,8 +2,8 @@
 
 The detector accepts what a camera or an image file gives: ``(H, W)`` grayscale, ``(H, W, 3)`` BGR
 or ``(H, W, 4)`` BGRA, as ``uint8`` (used as is), ``uint16`` (scaled by 1/257 to 8 bits) or a
-floating type with values in ``[0, 1]`` (scaled by 255). Anything else is an :class:`ImageError`
-whose message says what is wrong; :class:`vision.MarkerDetector` turns that into a not-detected
+floating type with values in ``[0, 1]`` (scaled by 255), in either byte order. Anything else is
+an :class:`ImageError` whose message says what is wrong; :class:`vision.MarkerDetector` turns that into a not-detected
 result, so a bad image never raises out of ``detect``.
 """
 from __future__ import annotations
@@ -42,6 +42,8 @@ def to_gray_u8(image: object) -> np.ndarray:
     h, w = image.shape[:2]
     if h < MIN_SIZE_PX or w < MIN_SIZE_PX:
         raise ImageError(f"image is {w} x {h} px; at least {MIN_SIZE_PX} x {MIN_SIZE_PX} needed")
+    if not image.dtype.isnative:  # e.g. big-endian 16-bit samples read from a raw file
+        image = image.astype(image.dtype.newbyteorder("="))
     if image.dtype == np.uint8:
         img = image
     elif image.dtype == np.uint16:

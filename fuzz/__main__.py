@@ -1,0 +1,77 @@
+"""Coverage-guided fuzzing of runwaynav's entry points with atheris (libFuzzer for Python).
+
+    python -m fuzz --list                              the targets
+    python -m fuzz <target> -runs=100000               run a target (any libFuzzer option)
+    python -m fuzz <target> -max_total_time=180 DIR    ... for 3 minutes, growing corpus DIR
+    python -m fuzz table                               the corpus table of docs/reliability.md
+
+Targets (``fuzz.targets.TARGETS``): ``mcap``, ``tlog``, ``dataflash`` (``open_log`` on a file of
+that type), ``config`` (the TOML loaders) and ``filter`` (``NavigationFilter.push`` on a damaged
+simulated approach). Without a corpus directory the target's seeds are written to a temporary
+one. Crashing inputs are written to ``fuzz-findings/<target>-crash-<sha1>`` (libFuzzer's
+``-artifact_prefix``); replay one with ``python -m fuzz <target> fuzz-findings/<file>``.
+
+Needs the optional extra ``fuzz`` (``pip install atheris``); nothing else in runwaynav does.
+"""
+from __future__ import annotations
+
+import sys
+import tempfile
+from pathlib import Path
+
+#: packages whose code atheris instruments for coverage
+INSTRUMENTED = ["datasets", "vision", "fusion", "faults", "fuzz", "pymavlink", "mcap", "tomllib",
+                "pydantic"]
+
+
+def _usage() -> str:
+    from fuzz.targets import TARGETS
+
+    lines = [__doc__.strip(), "", "targets:"]
+    lines += [f"  {t.name:<10} {t.description}" for t in TARGETS.values()]
+    return "\n".join(lines)
+
+
+def main(argv: list[str]) -> int:
+    if not argv or argv[0] in ("-h", "--help", "--list"):
+        print(_usage())
+        return 0
+    if argv[0] == "table":
+        from fuzz.corpus import main as table
+
+        return table(argv[1:])
+    name, options = argv[0], argv[1:]
+    try:
+        import atheris
+    except ImportError:
+        print("python -m fuzz needs atheris: pip install atheris (the 'fuzz' extra)",
+              file=sys.stderr)
+        return 2
+    with atheris.instrument_imports(include=INSTRUMENTED):
+        from fuzz import targets
+        import datasets.logs  # noqa: F401 - imported here to be instrumented
+        import datasets.config  # noqa: F401
+        import fusion.filter  # noqa: F401
+        import faults.scenario  # noqa: F401
+    target = targets.TARGETS.get(name)
+    if target is None:
+        print(f"unknown target {name!r}; known: {', '.join(targets.TARGETS)}", file=sys.stderr)
+        return 2
+    if name == "filter":
+        targets.approach()  # simulate once before fuzzing starts
+    if not any(not o.startswith("-") for o in options):  # no corpus directory: the seeds
+        corpus = Path(tempfile.mkdtemp(prefix=f"runwaynav-{name}-corpus-"))
+        for k, seed in enumerate(target.seeds()):
+            (corpus / f"seed{k}").write_bytes(seed)
+        options.append(str(corpus))
+    if not any(o.startswith("-artifact_prefix=") for o in options):
+        findings = Path("fuzz-findings")
+        findings.mkdir(exist_ok=True)
+        options.insert(0, f"-artifact_prefix={findings}/{name}-")
+    atheris.Setup([f"fuzz-{name}", *options], target.one_input)
+    atheris.Fuzz()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

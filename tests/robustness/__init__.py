@@ -1,0 +1,1 @@
+"""The bad-input corpus: every entry point fed damaged, absurd or hostile input (issue #8)."""

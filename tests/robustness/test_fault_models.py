@@ -1,0 +1,24 @@
+"""The filter under fault models: an estimate to the end, finite, with its NEES reported (the
+whole table: ``python -m fuzz table faults``, docs/reliability.md)."""
+import math
+
+import pytest
+
+from fuzz import corpus
+
+#: one fault per sensor family; the rest run in ``python -m fuzz table faults``
+SAMPLE = ["gnss-garbage", "gnss-loss", "gnss-spoofing", "ils-loss", "baro-drift",
+          "vision-false-detections"]
+
+
+def test_every_builtin_fault_scenario_builds():
+    names = [n for n, faults in corpus.fault_scenarios()]
+    assert set(SAMPLE) <= set(names) and len(names) >= 20
+    assert all(faults for n, faults in corpus.fault_scenarios() if n != "nominal")
+
+
+@pytest.mark.parametrize("name", SAMPLE)
+def test_filter_keeps_estimating_under_the_fault(name):
+    (run,) = corpus.fault_runs([name])  # raises Finding on NaN, a crash or a bad covariance
+    assert run.to_the_end, run
+    assert math.isfinite(run.end_error_m) and run.samples > 0 and run.nees_mean is not None
