@@ -991,13 +991,15 @@ class DataflashReader(MavlinkLogReader):
             with damage.console(native=True):  # pymavlink prints what it skips: count it
                 return DFReader.DFReader_binary(str(path), zero_time_base=True)
 
+        short = _without_short_fmts(self.path, damage)  # pymavlink would loop on them
+        base = self.path if short is None else short
         try:
-            reader = open_reader(self.path)
+            reader = open_reader(base)
         except Exception:  # its index pass stops at a FMT (or FMTU) it cannot use
             reader = None
             for repair in (_without_bad_fmts, _readable_prefix):  # drop them, else cut there
                 n_bad = len(damage.bad_formats)
-                copy = repair(self.path, damage, open_reader)
+                copy = repair(base, damage, open_reader)
                 if copy is None:
                     continue
                 try:
@@ -1011,6 +1013,9 @@ class DataflashReader(MavlinkLogReader):
                     copy.unlink()  # the reader keeps its mapping of the file
             if reader is None:
                 raise
+        finally:
+            if short is not None:
+                short.unlink()
         try:
             ended = False
             while not ended:
@@ -1090,6 +1095,28 @@ def _readable_prefix(path: Path, damage: "_Damage", open_reader: Callable[[Path]
         return None
     damage.unreadable(bounds[lo], len(data) - bounds[lo])
     return _temp_copy(data[:bounds[lo]])
+
+
+def _without_short_fmts(path: Path, damage: "_Damage") -> Path | None:
+    """A temporary copy without the FMT records that declare a message shorter than its 3-byte
+    header (pymavlink's reader, even its constructor, then returns one message forever without
+    moving on); None, without copying, if there are none (the usual case)."""
+    import mmap
+
+    with open(path, "rb") as fh, mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) as data:
+        short = []
+        start = data.find(DATAFLASH_MAGIC + b"\x80")
+        while start != -1:
+            if start + 5 <= len(data) and data[start + 4] < 3:
+                short.append(start)
+            start = data.find(DATAFLASH_MAGIC + b"\x80", start + 1)
+        if not short:
+            return None
+        copy = bytearray(data)
+    for off in short:
+        copy[off:off + 2] = b"\0\0"
+        damage.bad_format(off)
+    return _temp_copy(bytes(copy))
 
 
 def _without_bad_fmts(path: Path, damage: "_Damage", open_reader: Any = None) -> Path | None:
