@@ -5,7 +5,8 @@ Messages are decoded by exactly the code that reads ``.tlog`` files
 recording give the same records. The link is built to survive a real radio link:
 
 - only the configured system (and component) is accepted; without one, the link locks onto the
-  first system that sends a HEARTBEAT; everything else is a counted rejection;
+  first system that sends a HEARTBEAT other than a ground station's; everything else is a
+  counted rejection;
 - with a signing key, packets that are unsigned, badly signed or replayed (old timestamp) are
   rejected by the MAVLink 2 signing check and counted. The check is ours
   (:func:`_checked_signature`): pymavlink's records a stream's timestamp before it verifies the
@@ -47,6 +48,8 @@ from datasets.records import Record
 
 #: a repeated packet is recognised among this many recent packets of the same sender
 DUPLICATE_WINDOW = 64
+#: MAV_TYPE of a ground control station: its HEARTBEAT does not lock the link
+MAV_TYPE_GCS = 6
 #: UDP socket receive buffer asked for, bytes (the kernel may cap it: net.core.rmem_max)
 UDP_RECEIVE_BUFFER = 4 * 1024 * 1024
 #: the decoder's report keeps this many of the latest clock events on a live link (bounded)
@@ -86,7 +89,8 @@ class LinkOptions:
         connection: pymavlink connection string (``udpin:127.0.0.1:14550``, ``tcp:host:5760``,
             ``/dev/ttyUSB0``...).
         baud: serial baud rate (serial connections only).
-        accept_system: MAVLink system id to accept; None locks onto the first HEARTBEAT's.
+        accept_system: MAVLink system id to accept; None locks onto the first HEARTBEAT's that
+            is not a ground station's (``MAV_TYPE_GCS``).
         accept_component: component id to accept; None accepts any of the system's.
         signing_key: 32-byte MAVLink 2 signing key; when set, only correctly signed packets are
             accepted.
@@ -425,6 +429,9 @@ class MavlinkLink:
         if mtype == "BAD_DATA":
             self._decoder.feed(msg)  # counted as a malformed packet by the decoder
             return
+        if mtype.startswith("UNKNOWN_"):  # an id the dialect does not know (no source system)
+            st.rejected["unknown message id"] += 1
+            return
         src, comp = msg.get_srcSystem(), msg.get_srcComponent()
         if (src, comp) in self.options.ignore_ids:
             st.rejected["own packet echoed back"] += 1
@@ -432,6 +439,9 @@ class MavlinkLink:
         if st.system is None:
             if mtype != "HEARTBEAT" or src == 0:
                 st.rejected["before the first HEARTBEAT"] += 1
+                return
+            if getattr(msg, "type", None) == MAV_TYPE_GCS:  # a ground station is not the vehicle
+                st.rejected["ground station HEARTBEAT (not locked onto)"] += 1
                 return
             st.system = src
         if src != st.system:

@@ -98,7 +98,7 @@ def faults_from_tables(source: str, tables: Any, prefix: str = "fault") -> list[
         if not isinstance(table, dict):
             raise ConfigError(source, key, "must be a table")
         kind = table.get("type")
-        if kind not in FAULT_TYPES:
+        if not isinstance(kind, str) or kind not in FAULT_TYPES:
             raise ConfigError(source, f"{key}.type",
                               f"unknown fault type {kind!r} (known: {', '.join(sorted(FAULT_TYPES))})")
         cls = FAULT_TYPES[kind]

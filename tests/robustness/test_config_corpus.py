@@ -27,9 +27,6 @@ def test_every_broken_config_is_a_config_error():
         assert rows[f"config: {cls}"].tried > 0
 
 
-@pytest.mark.xfail(strict=True, reason="faults/scenario.py faults_from_tables: `kind not in "
-                   "FAULT_TYPES` raises TypeError for a list/table `type`; needs an isinstance "
-                   "check before the lookup")
 def test_fault_type_that_is_not_a_string(tmp_path):
     from faults.scenario import load_faults
 

@@ -63,7 +63,7 @@ def test_crc_errors_truncated_frames_unknown_ids_and_mixed_versions():
     assert _malformed(stats) >= 10  # the CRC errors
     crc = [k for k in stats.rejected if "CRC" in k]
     assert len(crc) == 1, crc  # one kind, not one key per packet (bounded report)
-    assert sum(stats.rejected.values()) >= 15  # and the unknown ids (see the xfail below)
+    assert sum(stats.rejected.values()) >= 15  # and the unknown ids
     t = [r.t_ns for r in imu]
     assert t == sorted(t)
 
@@ -101,9 +101,6 @@ def test_replayed_and_forged_signed_packets_are_rejected():
     assert _malformed(stats) >= len(forged) + len(unsigned_v1) + 9
 
 
-@pytest.mark.xfail(strict=True, reason="datasets/mavlink_link.py locks onto the first "
-                   "HEARTBEAT's system, even a ground station's (type MAV_TYPE_GCS, system 255): "
-                   "it should lock onto an autopilot (type != GCS / component 1) only")
 def test_a_ground_station_heartbeat_does_not_capture_the_link():
     gcs = builders.mavlink(2, system=255)
     hb = gcs.heartbeat_encode(6, 8, 0, 0, 4, 3).pack(gcs)  # MAV_TYPE_GCS, MAV_AUTOPILOT_INVALID
@@ -132,9 +129,6 @@ def test_a_garbage_datagram_does_not_swallow_the_next_one():
     assert len(imu) == 20
 
 
-@pytest.mark.xfail(strict=True, reason="datasets/mavlink_link.py: a packet with an id the "
-                   "dialect does not know is counted as 'wrong system id 0' (pymavlink's "
-                   "MAVLink_unknown has no source system); it should be 'unknown message id'")
 def test_unknown_message_ids_are_named_as_such():
     v2 = builders.mavlink(2)
     unknown = b"\xfd\x05\x00\x00\x07\x01\x01\xff\xff\xff" + b"\x00" * 7
