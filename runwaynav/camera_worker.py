@@ -322,13 +322,19 @@ class CameraWorker:
         self._paced_speed = float(options.speed) if paced else 1.0
 
     # --- life cycle ------------------------------------------------------------------------
+    def start_detector(self) -> None:
+        """Start the detector process now (PROCESS mode; nothing in THREAD mode), so that a
+        later :meth:`start` of the capture does not wait for it (``runwaynav live`` starts the
+        capture when the telemetry has begun, and must not stall then)."""
+        if self.options.mode is WorkerMode.PROCESS and self._proc is None:
+            self._proc = _ProcessDetector(self._detector)
+
     def start(self) -> "CameraWorker":
         """Start the detector (process first, so no frame waits for its start) and the capture."""
         if self._started:
             raise RuntimeError("CameraWorker.start called twice")
         self._started = True
-        if self.options.mode is WorkerMode.PROCESS:
-            self._proc = _ProcessDetector(self._detector)
+        self.start_detector()
         self._threads = [
             threading.Thread(target=self._detect_loop, name="camera-detect", daemon=True),
             threading.Thread(target=self._capture_loop, name="camera-capture", daemon=True)]

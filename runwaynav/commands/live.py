@@ -25,10 +25,20 @@ record was dropped and the sender did not reboot (see ``docs/live.md``).
 
 Restarts: a sender reboot (its clock steps back) or more than ``--restart-gap-s`` of sender time
 without IMU restarts the filter (a ``live_restart`` event; ODOMETRY ``reset_counter`` + 1).
+
+A camera (``--video SOURCE --camera NAME|FILE [--marker NAME|FILE] --runway ...``): the
+frames go through a :class:`runwaynav.camera_worker.CameraWorker` (latest-frame-wins: frames
+the detector could not take are skipped and counted); each exposure is pushed when captured and
+each fix when ready, merged with the link's records in the order they were produced, both put
+on the autopilot's clock by :class:`LiveCamera` (``--video-offset-ms``, else CAMERA_TRIGGER
+pairs, else the host clock: ``--video-clock``). The filter's camera is ``--camera`` with the
+mount of its file's ``[extrinsics]``. The summary's ``camera`` entry has the counts, the clock
+(mode, offset, uncertainty) and the capture -> fix and capture -> fused latencies.
 """
 from __future__ import annotations
 
 import argparse
+import heapq
 import json
 import math
 import signal
@@ -46,6 +56,18 @@ MAX_UNWRITTEN = 500
 CATCH_UP_FRACTION = 10
 #: sender time after the first 3-D fix at which the frame is fixed even without a baro sample
 ANCHOR_WAIT_NS = 1_000_000_000
+#: --video-clock auto: autopilot time after the first IMU sample within which a CAMERA_TRIGGER
+#: must arrive for the frame clock to be fitted through triggers (else: the host clock)
+TRIGGER_WAIT_NS = 5_000_000_000
+#: frame / trigger pairs before the trigger fit is used; refitted with each pair up to the maximum
+MIN_TRIGGER_PAIRS = 5
+MAX_TRIGGER_PAIRS = 200
+#: camera records held while the frame clock is not known yet (older ones dropped, counted)
+HELD_CAMERA_RECORDS = 500
+#: IMU samples over which the scatter of (autopilot time - host receive time) is measured
+HOST_SCATTER_SAMPLES = 200
+#: vision fixes waiting for their fusion status (for the capture -> fused latency)
+WAITING_FIXES = 256
 
 
 def register(sub) -> None:
@@ -96,7 +118,317 @@ def register(sub) -> None:
     r.add_argument("--idle-exit-s", type=float, default=None,
                    help="stop after this long without a packet (once one has arrived)")
     r.add_argument("--json", default=None, help="write the session summary JSON here")
+    v = r.add_argument_group("camera (docs/live.md, 'A camera')")
+    v.add_argument("--video", default=None, metavar="SOURCE",
+                   help="frames to detect the marker in: image folder, video file, device number "
+                   "or stream URL (needs --runway and --camera)")
+    v.add_argument("--camera", default=None, metavar="NAME|FILE",
+                   help="camera model with its mount (the TOML's [extrinsics])")
+    v.add_argument("--marker", default=None, metavar="NAME|FILE",
+                   help="threshold marker to detect (default: the runway's)")
+    v.add_argument("--video-offset-ms", type=float, default=None,
+                   help="known offset: autopilot time = frame time + this (default: estimated, "
+                   "see --video-clock)")
+    v.add_argument("--video-clock", choices=("auto", "trigger", "host"), default="auto",
+                   help="without --video-offset-ms: fit through the telemetry's CAMERA_TRIGGERs "
+                   "(trigger), the host clock at the first IMU sample (host), or triggers when "
+                   "one comes within 5 s of telemetry, else the host clock (auto, the default)")
+    v.add_argument("--video-mode", choices=("thread", "process"), default="thread",
+                   help="run the detector in a thread or its own process (default thread)")
     r.set_defaults(func=run)
+
+
+# --- the camera (--video) ----------------------------------------------------------------------
+def _trim_fifo(d: dict, keep: int) -> None:
+    """Drop the oldest entries of an insertion-ordered dict down to ``keep``."""
+    while len(d) > keep:
+        del d[next(iter(d))]
+
+
+def _finite_or_none(x: float) -> float | None:
+    return float(x) if x is not None and math.isfinite(x) else None
+
+
+def _peeked(source: Any) -> Any:
+    """A file source whose first frame has been read, so that its time is known before the
+    capture starts; the frames are yielded unchanged."""
+    from datasets.errors import DatasetError
+    from datasets.video import FrameSource
+
+    class Peeked(FrameSource):
+        def __init__(self) -> None:
+            super().__init__(source.name)
+            self._it = source.frames()
+            try:
+                self._first: Any = next(self._it)
+            except StopIteration:
+                raise DatasetError(source.name, "no frame in the video source") from None
+            self.first_t_src_ns = int(self._first.t_src_ns)
+
+        def frames(self):  # type: ignore[no-untyped-def]
+            first, self._first = self._first, None
+            if first is not None:
+                yield first
+            yield from self._it
+
+        def close(self) -> None:
+            source.close()
+
+    return Peeked()
+
+
+class LiveCamera:
+    """``--video``: the camera worker, the clock of its frames, its records on the autopilot's
+    clock.
+
+    The worker's own clock is the identity (frame times as the source gives them); this class
+    maps each exposure and fix with the :class:`datasets.video.ClockMap` once it is known:
+
+    * ``fixed``: ``--video-offset-ms``;
+    * ``camera_trigger``: the telemetry's CAMERA_TRIGGERs (``CameraExposure`` records of the link,
+      not fused themselves): frame k of the video is the trigger of sequence ``s0 + k``, ``s0`` the
+      first trigger's; ``ClockMap.fit`` (offset only) after :data:`MIN_TRIGGER_PAIRS` pairs,
+      refitted with each pair up to :data:`MAX_TRIGGER_PAIRS` (``--video-clock trigger`` waits
+      for them however long it takes; ``auto`` takes them when the first comes in time);
+    * ``host``: ``--video-clock host``, or (``auto``) no trigger within :data:`TRIGGER_WAIT_NS`
+      of autopilot time after the first IMU sample: the host clock at that sample,
+      ``t_ap = t_ap1 + (host - host_recv1)``; the link's latency of that sample is in the
+      offset (not observable), the uncertainty reported is the scatter of ``t_ap - host_recv``
+      over the first :data:`HOST_SCATTER_SAMPLES` IMU samples.
+
+    When the capture starts: a device or stream at the first IMU sample (fixed, host) or the
+    first trigger; a file (paced at its frame times like a camera) when the autopilot's clock
+    reaches the first frame's mapped time (fixed), at the first trigger (camera_trigger), or at
+    the decision for the host clock (its first frame is then taken as captured then).
+    """
+
+    def __init__(self, args: argparse.Namespace, camera: Any, marker: Any) -> None:
+        from datasets.video import LiveSource, open_video
+        from runwaynav.camera_worker import CameraWorker, WorkerMode, WorkerOptions
+        from vision import MarkerDetector
+
+        self.camera = camera
+        self.spec = str(args.video)
+        source = open_video(args.video)
+        self.device = isinstance(source, LiveSource)
+        self.first_t_src_ns: int | None = None
+        if not self.device:
+            try:
+                source = _peeked(source)
+            except BaseException:
+                source.close()
+                raise
+            self.first_t_src_ns = source.first_t_src_ns
+        self.worker = CameraWorker(source, MarkerDetector(camera, marker), WorkerOptions(
+            camera_name=camera.name, mode=WorkerMode(args.video_mode)))
+        self.mode: str | None = None
+        self.wanted = args.video_clock  # auto, trigger, host
+        self.clock: Any = None
+        if args.video_offset_ms is not None:
+            from datasets.video import ClockMap
+
+            self.mode = "fixed"
+            self.clock = ClockMap.fixed(int(round(args.video_offset_ms * 1e6)))
+        self.started = False
+        self.start_t_ap_ns: int | None = None
+        self._imu1: tuple[int, int] | None = None  # (autopilot t_ns, host receive ns)
+        self._host_d: list[float] = []  # t_ap - host receive, first IMU samples
+        self._latest_ap_ns: int | None = None
+        self._triggers: dict[int, int] = {}  # seq -> autopilot t_ns (bounded)
+        self._first_seq: int | None = None
+        self.triggers = 0
+        self._frames: dict[int, int] = {}  # frame index -> source t_ns, for the trigger fit
+        self._new_pairs = False  # a trigger or a frame since the last fit
+        self._capture0_mono_ns: int | None = None
+        self._held: deque = deque(maxlen=HELD_CAMERA_RECORDS)
+        self.held_dropped = 0
+        self.unmappable = 0
+        self.waiting: dict[int, tuple[int, int]] = {}  # fix t_ns -> host (capture, ready) ns
+        self.fused_latency = LatencyHistogram()  # capture -> fused
+        self.ready_to_fused = LatencyHistogram()  # the detector's result -> fused
+        self.error: str | None = None
+
+    # --- telemetry side ---------------------------------------------------------------------
+    def on_link_record(self, rec: Any, recv_ns: int) -> bool:
+        """Note a link record; True when it is the camera's (a trigger: used for the clock,
+        not pushed to the filter, which gets the worker's exposure of that frame)."""
+        from datasets.records import CameraExposure, ImuSample
+
+        if isinstance(rec, CameraExposure):
+            self.triggers += 1
+            seq = int(rec.frame_id)
+            if self._first_seq is None:
+                self._first_seq = seq
+            self._triggers[seq] = int(rec.t_ns)
+            self._new_pairs = True
+            _trim_fifo(self._triggers, 4 * MAX_TRIGGER_PAIRS)
+            return True
+        if isinstance(rec, ImuSample):
+            t = int(rec.t_ns)
+            if self._imu1 is None:
+                self._imu1 = (t, recv_ns)
+            if len(self._host_d) < HOST_SCATTER_SAMPLES:
+                self._host_d.append(float(t - recv_ns))
+            self._latest_ap_ns = t if self._latest_ap_ns is None else max(self._latest_ap_ns, t)
+        return False
+
+    def poll(self) -> None:
+        """Start the capture when it is due (see the class doc)."""
+        if self.started or self._imu1 is None:
+            return
+        if self.mode == "fixed":
+            due = (self.device or self._latest_ap_ns is None
+                   or self._latest_ap_ns >= self.clock.to_autopilot_ns(self.first_t_src_ns))
+        elif self._first_seq is not None and self.wanted != "host":
+            self.mode, due = "camera_trigger", True
+        elif self.wanted == "host" or (
+                self.wanted == "auto" and self._latest_ap_ns is not None
+                and self._latest_ap_ns - self._imu1[0] >= TRIGGER_WAIT_NS):
+            self.mode, due = "host", True
+        else:
+            due = False  # waiting for a trigger
+        if due:
+            self.start_t_ap_ns = self._latest_ap_ns
+            self.worker.start()
+            self.started = True
+            print(f"live: camera {self.camera.name} started ({self.mode} clock)", file=sys.stderr)
+
+    def _fit_triggers(self) -> None:
+        from datasets.video import ClockMap
+
+        if self._first_seq is None:
+            return
+        src, ap = [], []
+        for k, t_src in self._frames.items():
+            t_ap = self._triggers.get(self._first_seq + k)
+            if t_ap is not None:
+                src.append(t_src)
+                ap.append(t_ap)
+        better = self.clock is None or self.clock.pairs_used < len(src)
+        if len(src) >= MIN_TRIGGER_PAIRS and better:
+            self.clock = ClockMap.fit(src, ap, with_drift=False)
+
+    # --- worker side ------------------------------------------------------------------------
+    def take(self) -> list[tuple[int, Any]]:
+        """The worker's new records, mapped onto the autopilot's clock (``(produced ns,
+        record)``), plus those held until the clock was known."""
+        from datasets.errors import DatasetError
+        from datasets.records import CameraExposure
+
+        if not self.started:
+            return []
+        try:
+            items = self.worker.get_items()
+        except DatasetError as exc:  # the source failed: counted, the session goes on
+            if self.error is None:
+                self.error = str(exc)
+                print(f"live: camera stopped: {exc}", file=sys.stderr)
+            items = []
+        for produced, rec in items:
+            if isinstance(rec, CameraExposure):
+                capture = produced - (rec.arrival_t_ns - rec.t_ns)
+                if self._capture0_mono_ns is None:
+                    self._capture0_mono_ns = capture
+                if self.mode == "camera_trigger" and len(self._frames) < MAX_TRIGGER_PAIRS:
+                    self._frames[int(rec.frame_id)] = int(rec.t_ns)
+                    self._new_pairs = True
+            if len(self._held) == self._held.maxlen:
+                self.held_dropped += 1
+            self._held.append((produced, rec))
+        if self.mode == "camera_trigger" and self._new_pairs:
+            self._new_pairs = False
+            self._fit_triggers()
+        if self.mode == "host" and self.clock is None and self._capture0_mono_ns is not None:
+            from datasets.video import ClockMap
+
+            t_ap1, recv1 = self._imu1  # type: ignore[misc]
+            t_src0 = (self.first_t_src_ns if self.first_t_src_ns is not None
+                      else self._held[0][1].t_ns)  # a device: the first exposure's
+            self.clock = ClockMap.fixed(t_ap1 - recv1 + self._capture0_mono_ns - t_src0)
+        if self.clock is None:
+            return []
+        out = []
+        while self._held:
+            produced, rec = self._held.popleft()
+            mapped = self._map(rec, produced)
+            if mapped is not None:
+                out.append((produced, mapped))
+        return out
+
+    def _map(self, rec: Any, produced_ns: int) -> Any:
+        """``rec`` on the autopilot's clock (None, counted, when it would be before its start);
+        for a fix, its host capture time is kept for the capture -> fused latency."""
+        from dataclasses import replace
+
+        from datasets.records import VisionFix
+
+        t = self.clock.to_autopilot_ns(rec.t_ns)
+        arrival = self.clock.to_autopilot_ns(rec.arrival_t_ns)
+        if t < 0:
+            self.unmappable += 1  # before the autopilot's clock began: an offset that is wrong
+            return None
+        shift = self._first_seq if self.mode == "camera_trigger" and self._first_seq else 0
+        mapped = replace(rec, t_ns=t, arrival_t_ns=max(arrival, t), frame_id=rec.frame_id + shift)
+        if isinstance(rec, VisionFix):
+            self.waiting[t] = (produced_ns - (rec.arrival_t_ns - rec.t_ns), produced_ns)
+            _trim_fifo(self.waiting, WAITING_FIXES)
+        return mapped
+
+    def on_outputs(self, outs: list[Any]) -> None:
+        """The vision statuses of a push: the capture -> fused latency of each fused fix."""
+        from fusion.outputs import AidStatus
+
+        now = time.monotonic_ns()
+        for o in outs:
+            if isinstance(o, AidStatus) and o.sensor == "vision":
+                times = self.waiting.pop(int(o.t_ns), None)
+                if times is not None and o.fused:
+                    self.fused_latency.add(now - times[0])
+                    self.ready_to_fused.add(now - times[1])
+
+    def summary(self) -> dict[str, Any]:
+        import numpy as np
+
+        st = self.worker.stats().summary()
+        ex = self.camera.extrinsics
+        clock: dict[str, Any] = {"mode": self.mode, "offset_ms": None, "offset_sigma_ms": None}
+        if self.clock is not None:
+            c = self.clock
+            clock.update(offset_ms=c.offset_ns / 1e6, offset_sigma_ms=c.offset_sigma_ns / 1e6,
+                         drift_ppm=c.drift * 1e6, pairs_used=c.pairs_used,
+                         residual_rms_ms=c.residual_rms_ns / 1e6)
+            if self.mode == "host":
+                d = np.asarray(self._host_d)
+                clock["offset_sigma_ms"] = float(np.std(d)) / 1e6 if len(d) > 1 else None
+                clock["note"] = ("host clock at the first IMU sample; sigma: scatter of autopilot "
+                                 f"time - host receive time over {len(d)} IMU samples (a constant "
+                                 "link latency is in the offset and not in sigma)")
+            elif self.mode == "fixed":
+                clock["note"] = "--video-offset-ms (declared exact)"
+            else:
+                clock["note"] = (f"fit through {c.pairs_used} frame / CAMERA_TRIGGER pairs "
+                                 f"(frame k = trigger seq {self._first_seq} + k); sigma = residual "
+                                 "RMS / sqrt(n)")
+        return {
+            "source": self.spec, "camera": self.camera.name,
+            "mount": {"from": "the camera file's [extrinsics]",
+                      "R_BtoC_rpy_deg": [float(a) for a in ex.mount_deg],
+                      "p_CinB_m": [float(a) for a in ex.p_CinB_m]},
+            "captured": st["captured"], "processed": st["processed"], "skipped": st["skipped"],
+            "detected": st["detected"], "dropped": st["dropped"],
+            "not_detected": st["not_detected"],
+            "held_dropped": self.held_dropped, "unmappable": self.unmappable,
+            "latency_capture_to_fix_ms": {k: _finite_or_none(st[f"latency_ms_{k}"])
+                                          for k in ("p50", "p99", "max")},
+            "detect_ms": {k: _finite_or_none(st[f"detect_ms_{k}"]) for k in ("p50", "p99")},
+            "latency_capture_to_fused_ms": self.fused_latency.summary(),
+            "latency_fix_to_fused_ms": self.ready_to_fused.summary(),
+            "clock": clock, "triggers_received": self.triggers,
+            "start_t_ap_ns": self.start_t_ap_ns, "error": self.error or st["error"],
+        }
+
+    def close(self) -> None:
+        self.worker.close()
 
 
 # --- latency statistics with bounded memory ---------------------------------------------------------
@@ -240,6 +572,7 @@ class LiveSession:
             if value is not None and not (math.isfinite(value) and lo <= value <= hi):
                 raise ConfigError("command line", flag, f"must be within [{lo:g}, {hi:g}], got {value}")
         self.max_age_ns = int(args.max_age_s * 1e9)
+        self.camera: LiveCamera | None = self._camera(args)
         self.too_late = 0
         self._behind = False
         self.pre_fed = 0
@@ -258,11 +591,18 @@ class LiveSession:
         self.received_path = f"{self.prefix}.received.tlog" if self.prefix else None
         self.sent_path = f"{self.prefix}.sent.tlog" if self.prefix else None
         own = ((args.system_id, args.component_id),)
-        self.link = MavlinkLink(LinkOptions(
-            args.connection, baud=args.baud, accept_system=args.accept_system,
-            accept_component=args.accept_component, signing_key=key, queue_size=args.queue_size,
-            record_to=Path(self.received_path) if self.received_path else None,
-            ignore_ids=own))
+        try:
+            self.link = MavlinkLink(LinkOptions(
+                args.connection, baud=args.baud, accept_system=args.accept_system,
+                accept_component=args.accept_component, signing_key=key,
+                queue_size=args.queue_size,
+                record_to=Path(self.received_path) if self.received_path else None,
+                ignore_ids=own,
+                **({"camera_name": self.camera.camera.name} if self.camera else {})))
+        except BaseException:
+            if self.camera is not None:
+                self.camera.close()  # the source is open
+            raise
         self.filt: Any = None
         self.fusion_options = self.options
         self.gnss_shift_ns = 0
@@ -286,6 +626,35 @@ class LiveSession:
         self.last_t_ns = 0
         self._stop = False
         self._unwritten: list[Any] = []
+
+    @staticmethod
+    def _camera(args: argparse.Namespace) -> "LiveCamera | None":
+        """The ``--video`` camera, or None; a bad combination of options is a ConfigError."""
+        from datasets.camera import load_camera
+        from datasets.errors import ConfigError
+        from datasets.runway import load_marker, load_runway
+
+        if args.video is None:
+            for flag in ("camera", "marker", "video_offset_ms"):
+                if getattr(args, flag) is not None:
+                    raise ConfigError("command line", "--" + flag.replace("_", "-"),
+                                      "only with --video")
+            return None
+        if args.runway is None:
+            raise ConfigError("command line", "--video", "needs --runway NAME|FILE (a vision fix "
+                              "is a pose in the runway's frame)")
+        if args.camera is None:
+            raise ConfigError("command line", "--video", "needs --camera NAME|FILE")
+        off = args.video_offset_ms
+        if off is not None and not (math.isfinite(off) and abs(off) <= 1e9):
+            raise ConfigError("command line", "--video-offset-ms",
+                              f"must be finite and within +-1e9 ms, got {off}")
+        if off is not None and args.video_clock != "auto":
+            raise ConfigError("command line", "--video-clock",
+                              "a given --video-offset-ms is the clock: give one of the two")
+        camera = load_camera(args.camera)
+        marker = load_marker(args.marker) if args.marker else load_runway(args.runway).marker
+        return LiveCamera(args, camera, marker)
 
     # --- output connection ------------------------------------------------------------------
     def _open_output(self) -> None:
@@ -358,7 +727,8 @@ class LiveSession:
         self.gnss_shift_ns = int(round(latency * 1e6))
         records = [self._shift(r) for r in records]
         self.fusion_options, notes = options_for_log(self.options, self.metadata)
-        self.rig = rig_for_log(self.metadata, records, runway=self.args.runway)
+        cams = {self.camera.camera.name: self.args.camera} if self.camera else None
+        self.rig = rig_for_log(self.metadata, records, runway=self.args.runway, cameras=cams)
         rw = self.rig.runway
         noise = self.fusion_options.imu.resolved(self.metadata.get("imu_grade"))
         rep = self.link.report
@@ -414,6 +784,8 @@ class LiveSession:
 
     # --- per record --------------------------------------------------------------------------
     def _process(self, rec: Any, recv_ns: int | None) -> None:
+        """Push one record, send and count what comes out (``recv_ns``: when the link parsed
+        it, for the latency statistics; None for the camera's and the records kept back)."""
         import numpy as np
 
         from datasets.records import ImuSample
@@ -454,6 +826,8 @@ class LiveSession:
                               "available": bool(o.available), "alert": bool(o.alert)}
         if recv_ns is not None:
             self.processed_latency.add(time.monotonic_ns() - recv_ns)
+        if self.camera is not None:
+            self.camera.on_outputs(outs)
         if self.writer is not None:
             self._unwritten.extend(outs)
             if len(self._unwritten) >= MAX_UNWRITTEN:
@@ -481,11 +855,14 @@ class LiveSession:
         if ev.kind == "reboot" and self.filt is not None:
             self._restart(max(ev.t_ns, self.last_t_ns), f"sender reboot ({ev.detail})")
 
-    def _on_record(self, rec: Any, recv_ns: int) -> None:
+    def _on_record(self, rec: Any, recv_ns: int, from_camera: bool = False) -> None:
         from datasets.records import AutopilotEstimate
 
         if isinstance(rec, AutopilotEstimate):  # references, never fused (as in replay)
             self.counts["autopilot estimates (not fused)"] += 1
+            return
+        if self.camera is not None and not from_camera and self.camera.on_link_record(rec, recv_ns):
+            self.counts["camera triggers (frame clock only)"] += 1
             return
         if self.filt is None:
             if len(self.pre) == self.pre.maxlen:
@@ -494,7 +871,7 @@ class LiveSession:
             if self._anchor_ready(rec):
                 self._anchor()
             return
-        self._process(self._shift(rec), recv_ns)
+        self._process(self._shift(rec), None if from_camera else recv_ns)
 
     # --- main loop ------------------------------------------------------------------------------
     def _age_limit(self, items: list[tuple[int, Any]]) -> int:
@@ -516,6 +893,8 @@ class LiveSession:
         from datasets.mavlink_link import LinkEvent
 
         self._open_output()
+        if self.camera is not None:
+            self.camera.worker.start_detector()  # a process detector starts before the telemetry
         self.link.start()
         print(f"live: listening on {self.args.connection}", file=sys.stderr, flush=True)
         t_start = time.monotonic()
@@ -525,13 +904,25 @@ class LiveSession:
                 now = time.monotonic()
                 if self.args.duration_s is not None and now - t_start >= self.args.duration_s:
                     break
+                cam = self.camera
+                if cam is not None:
+                    cam.poll()
                 items = self.link.get_items()
-                if not items:  # idle: write what is kept back, then wait for packets
+                cam_items = cam.take() if cam is not None else []
+                if not items and not cam_items:  # idle: write what is kept back, then wait
                     self._flush()
-                    items = self.link.get_items(timeout_s=0.02)
+                    # a running camera's records are polled at least every 5 ms
+                    wait = 0.005 if cam is not None and cam.started else 0.02
+                    items = self.link.get_items(timeout_s=wait)
+                    cam_items = cam.take() if cam is not None else []
                 limit = self._age_limit(items)
-                for recv_ns, item in items:
-                    if isinstance(item, LinkEvent):
+                # link and camera records in the order they were produced (both lists are)
+                merged = heapq.merge(((t, False, it) for t, it in items),
+                                     ((t, True, it) for t, it in cam_items), key=lambda x: x[0])
+                for recv_ns, from_camera, item in merged:
+                    if from_camera:
+                        self._on_record(item, recv_ns, from_camera=True)
+                    elif isinstance(item, LinkEvent):
                         self._on_event(item)
                     elif limit and self.filt is not None and time.monotonic_ns() - recv_ns > limit:
                         self.too_late += 1  # behind: the oldest go, the filter stays current
@@ -539,7 +930,7 @@ class LiveSession:
                     else:
                         self._on_record(item, recv_ns)
                     self.sender.tick()
-                if items:
+                if items or cam_items:
                     last_packet = time.monotonic()
                 self.sender.tick()
                 if (self.args.idle_exit_s is not None and last_packet is not None
@@ -547,6 +938,8 @@ class LiveSession:
                     break
         finally:
             self.link.close()
+            if self.camera is not None:
+                self.camera.close()
             self._flush()
             self._finish_filter()
             summary = self.summary(time.monotonic() - t_start)
@@ -589,6 +982,7 @@ class LiveSession:
             "integrity": ({**self.integrity, "note": self.integrity_note}
                           if (self.args.integrity or self.args.integrity_config) else None),
             "recordings": {"received": self.received_path, "sent": self.sent_path},
+            "camera": self.camera.summary() if self.camera is not None else None,
         }
 
 
@@ -620,6 +1014,17 @@ def run(args: argparse.Namespace) -> int:
               f"VAL {last['val_m']:.0f} m")
     if link["rejected"]:
         print("  rejected: " + ", ".join(f"{k} {v}" for k, v in link["rejected"].items()))
+    cam = summary.get("camera")
+    if cam:
+        c, lat = cam["clock"], cam["latency_capture_to_fused_ms"]
+        off = ("unknown" if c["offset_ms"] is None else f"{c['offset_ms']:.3f} ms"
+               + ("" if c["offset_sigma_ms"] is None else f" +- {c['offset_sigma_ms']:.3f} ms"))
+        print(f"  camera {cam['camera']}: {cam['captured']} frames, {cam['processed']} processed, "
+              f"{cam['skipped']} skipped, {cam['detected']} detected, "
+              f"{summary['outputs'].get('vision fused', 0)} fused; clock {c['mode']}, offset {off}")
+        if lat["count"]:
+            print(f"  latency capture -> fused: median {lat['median']:.1f} ms, "
+                  f"p99 {lat['p99']:.1f} ms, max {lat['max']:.1f} ms")
     if summary["rig"] is None:
         print("  no local frame: no 3-D GNSS fix received (no estimate)")
     return 0
