@@ -12,6 +12,8 @@ from datasets.frames import R_from_quat_wxyz, so3_exp, so3_log
 from datasets.records import VisionFix
 from datasets.runway import load_marker
 from vision import Detection, MarkerDetector, detection_to_vision_fix, three_point_pose
+from vision.detector import DetectorOptions, _x_shift
+from vision.refine import refine_corners
 from vision.pose import (PoseError, homography_from_points, key_features, key_features_jacobian,
                          pose_from_homography, pose_point_jacobian, project_inR, refine_pose)
 
@@ -182,6 +184,59 @@ def test_half_a_marker_is_placed_on_the_right_bars(narrow_detector):
     assert d.detected, d.reason
     assert np.isnan(d.corners_px[:3]).all() and np.abs(d.corners_px[3:] - und[3:]).max() < 0.5
     assert np.allclose(d.p_CinR_m, p, atol=0.5)
+
+
+def test_half_a_marker_without_runway_edges_is_ambiguous():
+    """Bars 0-2 alone on plain grass read as bars 0-2 or as 3-5 with the same evidence (the
+    other half's positions on grass either way, no runway edges): not detected, with the
+    reason; without the reading check the detector reports one of the two readings."""
+    R, p = approach_pose(400.0, lateral_m=2.0)
+    img, _, _ = render_marker_image(NARROW, MARKER, R, p, bars=(0, 1, 2), with_runway=False)
+    d = MarkerDetector(NARROW, MARKER).detect(img)
+    assert not d.detected and "ambiguous reading" in d.reason
+    assert "[0, 1, 2] or [3, 4, 5]" in d.reason and np.all(np.isnan(d.corners_px))
+    unchecked = MarkerDetector(NARROW, MARKER, DetectorOptions(resolve_readings=False))
+    assert unchecked.detect(img).detected
+
+
+def test_reading_shifted_by_one_spacing_is_corrected():
+    """Bars 2 and 5 too faint to be refined (17 grey levels over the runway, below the
+    refinement's 20): bars 0, 1, 3, 4 also fit positions 1, 2, 4, 5. Given the refinement of
+    that wrong reading, the contrast at every position puts the bars back where they are."""
+    import cv2
+
+    R, p = approach_pose(300.0, lateral_m=2.0)
+    bright, und, _ = render_marker_image(NARROW, MARKER, R, p, bars=(0, 1, 3, 4))
+    faint, _, _ = render_marker_image(NARROW, MARKER, R, p, bars=(2, 5), bar_grey=92)
+    img = np.maximum(bright, faint)
+    gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+    det = MarkerDetector(NARROW, MARKER)
+    H_true = homography_from_points(P_inR[:, [0, 2]], und.reshape(-1, 2))
+    wrong = refine_corners(gray, NARROW, MARKER, H_true @ _x_shift(4.5))
+    ok_wrong = np.all(np.isfinite(wrong.corners_px.reshape(6, -1)), axis=1)
+    assert ok_wrong.tolist() == [False, True, True, False, True, True]
+    assert np.abs(wrong.corners_px[1] - und[0]).max() < 0.5  # really the shifted reading
+    refined, ok, why = det._resolve_reading(gray, wrong, ok_wrong)
+    assert why == "" and ok.tolist() == [True, True, False, True, True, False]
+    assert np.abs(refined.corners_px[ok] - und[ok]).max() < 0.5
+    d = det.detect(img)
+    assert d.detected and np.abs(d.corners_px[ok] - und[ok]).max() < 0.5
+
+
+def test_pattern_shifts_of_septfonds(narrow_detector):
+    """The other readings of a set of refined bars: septfonds centres -12, -7.5, -3, 3, 7.5,
+    12 m."""
+    def shifts(bars):
+        ok = np.zeros(6, bool)
+        ok[list(bars)] = True
+        return narrow_detector._pattern_shifts(ok).tolist()
+
+    assert shifts((0, 1, 3, 4)) == [4.5]
+    assert shifts((1, 2, 4, 5)) == [-4.5]
+    assert shifts((0, 1, 2)) == [15.0]
+    assert shifts((3, 4, 5)) == [-15.0]
+    assert shifts((0, 1)) == [4.5, 15.0, 19.5]
+    assert shifts((2, 3)) == [] and shifts(range(6)) == [] and shifts((0, 2, 5)) == []
 
 
 def test_bright_clutter_is_rejected():

@@ -94,6 +94,31 @@ def test_evaluation_summary_bins_and_continuity():
     json.dumps(s, allow_nan=False)  # valid JSON
 
 
+def test_evaluation_counts_wrong_readings_per_bin_and_beyond_600_m():
+    from vision.evaluation import WRONG_READING_PX, Evaluation, FrameResult, corner_error_px
+
+    truth = np.arange(48, dtype=float).reshape(6, 4, 2)
+    found = truth.copy()
+    found[[0, 3]] = np.nan
+    assert corner_error_px(found, truth) == 0.0
+    assert corner_error_px(found + [3.0, 4.0], truth) == 5.0
+    assert np.isnan(corner_error_px(np.full((6, 4, 2), np.nan), truth))
+    ev = Evaluation()
+    err = np.zeros(6)
+    for d, det, ce in ((450, True, 0.3), (650, True, 0.4), (660, True, 8.0), (720, False, np.nan),
+                       (910, True, WRONG_READING_PX + 0.1), (930, True, WRONG_READING_PX)):
+        ev.frames.append(FrameResult(float(d), True, True, det, err, 5.0, "", 6.0, ce))
+    s = ev.summary()
+    assert s["wrong_readings"] == 2 and s["bins"][4]["wrong_readings"] == 0
+    far = {tuple(b["bin_m"]): b for b in s["far_bins"]}
+    assert list(far) == [(600.0, 700.0), (700.0, 800.0), (800.0, 900.0), (900.0, 1000.0)]
+    assert far[(600.0, 700.0)]["detections"] == 2 and far[(600.0, 700.0)]["wrong_readings"] == 1
+    assert far[(700.0, 800.0)]["frames"] == 1 and far[(700.0, 800.0)]["detections"] == 0
+    assert far[(900.0, 1000.0)]["wrong_readings"] == 1
+    assert far[(900.0, 1000.0)]["nees"] == {"mean": 6.0, "median": 6.0}
+    json.dumps(s, allow_nan=False)
+
+
 def test_frame_error_convention():
     from datasets.render.renderer import camera_pose_on_approach
     from vision.evaluation import frame_error

@@ -72,3 +72,41 @@ def test_side_lines_and_the_uncalibrated_method(setup, distance_m, lateral_m):
     est = estimate(det.side_lines.left.segment_px, det.side_lines.right.segment_px, half)
     assert est.height_m == pytest.approx(height, rel=0.03)
     assert est.lateral_deviation_m == pytest.approx(lateral_m, abs=0.3)
+
+
+@pytest.mark.parametrize("frame_id, p_CinR_m, q_CtoR_wxyz", [
+    # exact truth poses of septfonds-wide (seed 1) exposures at 1003, 918 and 836 m where the
+    # verification alone read bars 0, 1, 3, 4 as 1, 2, 4, 5 (or the mirror of it): corners
+    # 8-9 px off with a reprojection rms of 0.2-0.6 px. At these ranges (bars 2-3 px) which
+    # bars get refined changes with sub-millimetre pose changes, so the poses are given in full.
+    (440, (0.7465141384397824, -67.95704391719282, -1002.5493367074608),
+     (0.9970137056517416, -0.06716306719883301, 0.03811491224881987, 0.00021589648489899268)),
+    (478, (0.6126620022716537, -63.95681925349473, -917.5830598627915),
+     (0.9967521962766993, -0.0772400138173171, 0.01944597172741676, -0.011869863800961927)),
+    (515, (-0.0822247941590589, -59.03827597491097, -836.3196765823569),
+     (0.9974899791299052, -0.05685923490909328, 0.04156469066884222, -0.007290091259873832))])
+def test_far_wide_frames_are_read_on_the_right_bars(frame_id, p_CinR_m, q_CtoR_wxyz):
+    """The reading check (stage 5c) puts the refined bars of a distant, partly refined marker
+    on the bars they are; without it the same frames come out shifted by a whole bar."""
+    import cv2
+
+    from datasets.frames import R_from_quat_wxyz
+    from datasets.render import RenderOptions
+    from datasets.scenario import load_scenario
+    from vision.detector import DetectorOptions
+    from vision.evaluation import WRONG_READING_PX, corner_error_px
+
+    sc = load_scenario("septfonds-wide")
+    cam = sc.cameras[0].camera
+    options = sc.render[0] if getattr(sc, "render", ()) else RenderOptions()
+    renderer = Renderer(cam, sc.runway, options, seed=16)
+    frame = renderer.render(R_from_quat_wxyz(np.array(q_CtoR_wxyz)), np.array(p_CinR_m),
+                            frame_id=frame_id)
+    image = cv2.imdecode(np.frombuffer(frame.encode(), np.uint8), cv2.IMREAD_UNCHANGED)
+    truth = frame.truth.corners_px
+    det = MarkerDetector(cam, sc.runway.marker).detect(image)
+    assert det.detected, det.reason
+    assert corner_error_px(det.corners_px, truth) < 1.0
+    unchecked = MarkerDetector(cam, sc.runway.marker, DetectorOptions(resolve_readings=False))
+    old = unchecked.detect(image)
+    assert old.detected and corner_error_px(old.corners_px, truth) > WRONG_READING_PX

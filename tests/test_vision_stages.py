@@ -13,7 +13,7 @@ from vision.edges import EdgeKind, EdgeOptions, EdgePoints, detect_edges, scan_e
 from vision.matching import MatchOptions, match_marker, pattern_ratios
 from vision.pose import homography_from_points, project_inR
 from vision.quads import Quads, find_quads, line_intersection
-from vision.refine import RefineOptions, refine_corners
+from vision.refine import RefineOptions, refine_corners, shifted_contrasts
 
 from test_vision_images import approach_pose, look_at, render_marker_image, small_camera
 
@@ -269,6 +269,23 @@ def test_refinement_undistorts():
                                 und.reshape(-1, 2) + 0.5)
     ref = refine_corners(gray, cam, MARKER, H0)
     assert np.sqrt(np.mean((ref.corners_px - und) ** 2)) < 0.1
+
+
+def test_shifted_contrasts_show_the_bars_under_each_reading():
+    """Under the true homography every bar is bright; under the reading moved by one spacing
+    (4.5 m: bars 0, 1, 3, 4 taken for 1, 2, 4, 5) positions 0 (off the pattern, on the grass)
+    and 3 (the ground right of bar 2) show no bar, the others fall on real bars."""
+    cam = small_camera()
+    R, p = approach_pose(250.0, lateral_m=1.0)
+    img, und, _ = render_marker_image(cam, MARKER, R, p, pixel_noise=1.0)
+    gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+    H = homography_from_points(MARKER.corners_inR_m().reshape(-1, 3)[:, [0, 2]],
+                               und.reshape(-1, 2))
+    C = shifted_contrasts(gray, cam, MARKER, H, np.array([0.0, 4.5, 15.0]))
+    assert C.shape == (3, 6)
+    assert np.all(C[0] > 60)  # bars of 210 on a runway of 75
+    assert np.all(C[1][[1, 2, 4, 5]] > 60) and np.all(C[1][[0, 3]] < 10)
+    assert np.all(C[2][3:] > 60) and np.all(C[2][:3] < 10)  # bars 0-2 read as 3-5
 
 
 @pytest.mark.parametrize("make", [

@@ -11,7 +11,9 @@
 4. :func:`vision.matching.match_marker` (representation matching, rejection threshold),
 5. :func:`vision.refine.refine_corners` (top view with undistortion, refined corners), which also
    verifies the match: a match whose bars the top view does not confirm (at least half of the
-   marker) is dropped and the next-best one tried,
+   marker) is dropped and the next-best one tried; a partly refined marker is checked against
+   every other reading of the same bars (the pattern moved by whole bars) by the contrast at
+   every pattern position, and rejected when two readings are supported alike,
 6. :mod:`vision.pose` (homography decomposition refined by planar PnP, key features and their
    covariances propagated from the corner covariances), and
    :func:`vision.sidelines.detect_side_lines` (the runway edges around the marker),
@@ -39,7 +41,7 @@ from vision.pose import (PoseError, PoseFit, consistent_pose_covariance, homogra
                          ippe_poses, key_features,
                          key_features_jacobian, pose_from_homography, refine_pose)
 from vision.quads import QuadOptions, Quads, clamp_region, find_quads, side_pairs
-from vision.refine import RefineOptions, refine_corners
+from vision.refine import RefineOptions, Refined, refine_corners, shifted_contrasts
 from vision.sidelines import Polarity, SideLineOptions, SideLines, detect_side_lines
 
 __all__ = ["DetectorOptions", "Detection", "MarkerDetector", "detection_to_vision_fix"]
@@ -71,6 +73,16 @@ class DetectorOptions:
             0.18 px for a 2.5 px wide bar, 0.01 px for a 45 px one). The side edges of bars
             2-3 px wide are noisier than their line fits say (yaw / lateral errors ~2x the
             reported sigma on the wide camera beyond 600 m; docs/vision.md).
+        resolve_readings: check the chosen reading of a partly refined marker against every
+            other reading of the same refined bars (the pattern moved by whole bars, e.g.
+            septfonds bars 0, 1, 3, 4 read as 1, 2, 4, 5) by the contrast at every pattern
+            position (default True; False keeps the reading of the verification, which was
+            wrong in 16 of 130 wide-camera detections at 800-1000 m, docs/vision.md).
+        reading_contrast: a pattern position shows a bar under a reading when the top view
+            there is this many grey levels brighter than every strip around it (default 10,
+            half the refinement's ``min_contrast``: a bar too small or worn to be refined is
+            still brighter than the ground). The reading showing the most bars wins; a tie
+            with another reading is rejected as ambiguous.
     """
 
     edges: EdgeOptions = field(default_factory=EdgeOptions)
@@ -87,6 +99,8 @@ class DetectorOptions:
     cov_height_bias_px: float = 0.04
     cov_correlation_floor: float = 0.01
     cov_narrow_bar_px: float = 0.45
+    resolve_readings: bool = True
+    reading_contrast: float = 10.0
 
     def __post_init__(self) -> None:
         for name, cls in (("edges", EdgeOptions), ("chains", ChainOptions), ("quads", QuadOptions),
@@ -102,6 +116,8 @@ class DetectorOptions:
             raise ValueError("DetectorOptions.min_altitude_m must be finite")
         if not self.cov_narrow_bar_px >= 0.0:
             raise ValueError("DetectorOptions.cov_narrow_bar_px must be >= 0")
+        if not np.isfinite(self.reading_contrast):
+            raise ValueError("DetectorOptions.reading_contrast must be finite")
 
 
 def _nan(*shape: int) -> np.ndarray:
@@ -219,6 +235,10 @@ class MarkerDetector:
                 n_ok = 0 if ok is None else int(ok.sum())
                 return Detection.rejected(
                     f"no marker: only {n_ok} of {B} bars refined", B, match.cost, len(quads))
+            if o.resolve_readings:
+                refined, ok, why = self._resolve_reading(gray, refined, ok)
+                if why:
+                    return Detection.rejected(why, B, match.cost, len(quads))
             P = self._corners_inR_m[ok].reshape(-1, 3)
             uv = refined.corners_px[ok].reshape(-1, 2)
             cov_uv = refined.cov_px2[ok].reshape(-1, 2, 2)
@@ -354,8 +374,9 @@ class MarkerDetector:
             score: tuple[int, int] = (int(ok.sum()), 0)
             if best is not None and score[0] == best[2][0]:
                 if best[2][1] < 0:  # score the incumbent's side lines only when needed
-                    best = (best[0], best[1], (best[2][0], self._edge_score(gray, best[0])))
-                score = (score[0], self._edge_score(gray, refined))
+                    best = (best[0], best[1],
+                            (best[2][0], self._edge_score(gray, best[0].H_RtoU)))
+                score = (score[0], self._edge_score(gray, refined.H_RtoU))
             elif best is None:
                 score = (score[0], -1)
             if best is None or score > best[2]:
@@ -364,8 +385,104 @@ class MarkerDetector:
             return None, np.zeros(B, bool)
         return best[0], best[1]
 
-    def _edge_score(self, gray: np.ndarray, refined) -> int:
-        sides = detect_side_lines(gray, self.camera, self.marker, refined.H_RtoU,
+    def _resolve_reading(self, gray: np.ndarray, refined: Refined, ok: np.ndarray
+                         ) -> tuple[Refined, np.ndarray, str]:
+        """The reading of the refined bars the image supports: ``(refined, ok, "")``, or a
+        not-detected reason when another reading is supported as well.
+
+        With some bars not refined the same refined bars can be read as other bars of the
+        pattern (:meth:`_pattern_shifts`); both readings confirm the same bars and fit them
+        equally well (far away, 3-4 bars of 2-3 px, the reprojection rms says nothing). Under
+        each reading every pattern position is scored by its contrast in the top view
+        (:func:`vision.refine.shifted_contrasts`): a position shows a bar when the contrast is
+        at least ``options.reading_contrast``. The reading showing the most bars wins (another
+        reading is refined again under its homography, or relabelled if that confirms fewer
+        bars); among readings showing as many, the one under which more straight runway edges
+        are found (:meth:`_edge_score`); a tie left after that is ambiguous and rejected.
+        """
+        shifts = self._pattern_shifts(ok)
+        if shifts.size == 0:
+            return refined, ok, ""
+        o = self.options
+        d_all = np.r_[0.0, shifts]  # reading 0: the one the verification chose
+        C = shifted_contrasts(gray, self.camera, self.marker, refined.H_RtoU, d_all, o.refine)
+        shown = np.sum(C >= o.reading_contrast, axis=1)
+        top = np.nonzero(shown == shown.max())[0]
+        edges = np.zeros(len(d_all), int)
+        if top.size > 1:
+            # as many bars under several readings (e.g. half the marker seen, the other half's
+            # positions on plain ground either way): the runway edges decide, if they can
+            for i in top:
+                edges[i] = self._edge_score(gray, refined.H_RtoU @ _x_shift(d_all[i]))
+            top = top[edges[top] == edges[top].max()]
+        if top.size > 1:
+            bars = np.nonzero(ok)[0].tolist()
+            readings = " or ".join(str(self._moved_indices(ok, d_all[i]).tolist())
+                                   for i in top[:2])
+            return refined, ok, (
+                f"no marker: ambiguous reading (refined bars {bars} read as bars {readings}: "
+                f"{int(shown.max())} of {self.marker.n_bars} pattern positions show a bar and "
+                f"{int(edges[top[0]])} of 2 runway edges are found under both)")
+        if top[0] == 0:
+            return refined, ok, ""
+        return (*self._moved_refinement(gray, refined, ok, float(d_all[top[0]])), "")
+
+    def _moved_indices(self, ok: np.ndarray, d: float) -> np.ndarray:
+        """The bar indices of the ``ok`` bars under the reading shifted by ``d`` m."""
+        xc = self._x_centre_m
+        return np.array([int(np.argmin(np.abs(xc - (xc[i] + d)))) for i in np.nonzero(ok)[0]])
+
+    def _moved_refinement(self, gray: np.ndarray, refined: Refined, ok: np.ndarray, d: float
+                          ) -> tuple[Refined, np.ndarray]:
+        """The refinement under the reading shifted by ``d`` m: refined again from the moved
+        homography ``H(x) -> H(x - d)``; if that confirms fewer bars, the same corners with the
+        bars relabelled."""
+        B = self.marker.n_bars
+        H_moved = refined.H_RtoU @ _x_shift(d)
+        new_idx = self._moved_indices(ok, d)
+        corners = np.full_like(refined.corners_px, np.nan)
+        cov = np.full_like(refined.cov_px2, np.nan)
+        sig = np.full_like(refined.edge_sigma_px, np.nan)
+        old_idx = np.nonzero(ok)[0]
+        corners[new_idx], cov[new_idx] = refined.corners_px[old_idx], refined.cov_px2[old_idx]
+        sig[new_idx] = refined.edge_sigma_px[old_idx]
+        ok_moved = np.zeros(B, bool)
+        ok_moved[new_idx] = True
+        relabelled = Refined(corners, cov, H_moved, sig)
+        try:
+            again = refine_corners(gray, self.camera, self.marker, H_moved, self.options.refine)
+        except PoseError:
+            return relabelled, ok_moved
+        ok_again = np.all(np.isfinite(again.corners_px.reshape(B, -1)), axis=1)
+        ok_again &= np.all(np.isfinite(again.cov_px2.reshape(B, -1)), axis=1)
+        if ok_again.sum() >= ok_moved.sum():
+            return again, ok_again
+        return relabelled, ok_moved
+
+    def _pattern_shifts(self, confirmed: np.ndarray) -> np.ndarray:
+        """Shifts ``d`` (m along ``x_R``, nonzero) that move every ``confirmed`` bar onto a bar
+        of the same width (centres and widths within 5 % of the width): the other readings of
+        the same refined bars. In ``septfonds`` e.g. bars 0, 1, 3, 4 read as 1, 2, 4, 5
+        (``d = 4.5`` m) or bars 0-2 as 3-5 (``d = 15`` m)."""
+        xc, w = self._x_centre_m, self._width_m
+        pos = np.nonzero(confirmed)[0]
+        if pos.size == 0:
+            return np.zeros(0)
+        out = []
+        for d in np.unique(np.round(xc - xc[pos[0]], 9)):
+            if d == 0.0:
+                continue
+            moved = xc[pos][:, None] + d
+            hit = (np.abs(moved - xc[None, :]) <= 0.05 * w[None, :]) & (
+                np.abs(w[pos][:, None] - w[None, :]) <= 0.05 * w[None, :])
+            if np.all(hit.any(axis=1)):
+                out.append(float(d))
+        return np.array(out)
+
+    def _edge_score(self, gray: np.ndarray, H_RtoU: np.ndarray) -> int:
+        """Runway edges (0-2) found straight (rms < 0.5 px) at ``x_R = +-W/2`` under
+        ``H_RtoU``, either contrast."""
+        sides = detect_side_lines(gray, self.camera, self.marker, H_RtoU,
                                   replace(self.options.side_lines, polarity=Polarity.ANY))
         return sum(int(s.found and s.rms_px < 0.5) for s in (sides.left, sides.right))
 
@@ -380,6 +497,12 @@ def _narrow_bar_floor(corners_px: np.ndarray, floor_px: float) -> np.ndarray:
     var = np.where(ok, (floor_px / np.where(ok, w, 1.0)) ** 2, 0.0)
     return np.broadcast_to((var[:, None, None] * u[:, :, None] * u[:, None, :])[:, None],
                            corners_px.shape[:2] + (2, 2))
+
+
+def _x_shift(d_m: float) -> np.ndarray:
+    """Homography of the marker plane ``(x, z) -> (x - d_m, z)``: ``H @ _x_shift(d)`` is the
+    reading of ``H`` with the marker moved by ``d_m`` along ``x_R``."""
+    return np.array([[1.0, 0.0, -float(d_m)], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
 
 
 def _near(R0: np.ndarray, p0: np.ndarray, R1: np.ndarray, p1: np.ndarray) -> bool:

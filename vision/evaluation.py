@@ -7,7 +7,9 @@ the aerospace ZYX angles of the camera's forward-right-down axes in the runway-a
 forward-right-down frame, as ``datasets.render.camera_pose_on_approach`` defines them), and the
 detection rate over the frames that see the whole marker. Also the first (farthest) detection,
 the distance from which detection is continuous (every frame that sees the whole marker closer
-than it is detected), and false detections on frames without the runway.
+than it is detected), and false detections on frames without the runway. Beyond the last bin,
+per 100 m (``far_bins``): detections, wrong readings (the refined corners more than
+:data:`WRONG_READING_PX` from the truth: the marker read shifted by whole bars) and the NEES.
 """
 from __future__ import annotations
 
@@ -19,12 +21,18 @@ import numpy as np
 
 from datasets.frames import R_FRDtoC, euler_from_R
 
-__all__ = ["BINS_M", "FrameResult", "Evaluation", "evaluate", "attitude_ypr_deg", "format_table",
-           "pose_tangent_error", "pose_nees"]
+__all__ = ["BINS_M", "WRONG_READING_PX", "FrameResult", "Evaluation", "evaluate",
+           "attitude_ypr_deg", "format_table", "pose_tangent_error", "pose_nees",
+           "corner_error_px"]
 
 #: distance bins of the seed's Table 1 (plus 500-600 m), m
 BINS_M: tuple[tuple[float, float], ...] = ((50.0, 100.0), (100.0, 200.0), (200.0, 300.0),
                                            (300.0, 400.0), (400.0, 500.0), (500.0, 600.0))
+
+#: rms distance of the refined corners to the truth above which a detection is a wrong reading,
+#: px (the marker read shifted by whole bars: 7-10 px on the wide camera at 800-1100 m; right
+#: readings stay below ~1.2 px there)
+WRONG_READING_PX = 2.0
 
 #: R_VtoR of the renderer: the runway-aligned forward-right-down frame V in R
 _R_VtoR = R_FRDtoC
@@ -52,6 +60,8 @@ class FrameResult:
         reason: the detector's reason when not detected.
         nees: ``e^T P^-1 e`` of the pose error in the Pose3 tangent (:func:`pose_nees`) under
             the reported ``cov_pose``; NaN when not detected.
+        corner_error_px: rms distance of the detected bar corners (the bars found) to the
+            truth, undistorted px; NaN when not detected.
     """
 
     distance_m: float
@@ -62,6 +72,12 @@ class FrameResult:
     elapsed_ms: float
     reason: str = ""
     nees: float = float("nan")
+    corner_error_px: float = float("nan")
+
+    @property
+    def wrong_reading(self) -> bool:
+        """Detected, with the corners more than :data:`WRONG_READING_PX` from the truth."""
+        return bool(self.detected and self.corner_error_px > WRONG_READING_PX)
 
 
 def pose_tangent_error(R_est, p_est, R_true, p_true) -> np.ndarray:
@@ -78,6 +94,17 @@ def pose_nees(R_est, p_est, cov_pose, R_true, p_true) -> float:
     """Normalised estimation error squared ``e^T P^-1 e`` (6 dof: mean 6 if consistent)."""
     e = pose_tangent_error(R_est, p_est, R_true, p_true)
     return float(e @ np.linalg.solve(np.asarray(cov_pose, float), e))
+
+
+def corner_error_px(corners_px: np.ndarray, truth_px: np.ndarray) -> float:
+    """rms distance (px) of the corners found (finite rows of ``corners_px``, (B, 4, 2)) to
+    ``truth_px`` (B, 4, 2); NaN if none is found."""
+    c = np.asarray(corners_px, float).reshape(-1, 2)
+    t = np.asarray(truth_px, float).reshape(-1, 2)
+    ok = np.all(np.isfinite(c), axis=1) & np.all(np.isfinite(t), axis=1)
+    if not ok.any():
+        return float("nan")
+    return float(np.sqrt(np.mean(np.sum((c[ok] - t[ok]) ** 2, axis=1))))
 
 
 def frame_error(R_est, p_est, R_true, p_true) -> np.ndarray:
@@ -109,10 +136,19 @@ class Evaluation:
                 col = E[:, i] if len(E) else np.zeros(0)
                 row[name] = {"bias": float(col.mean()) if col.size else None,
                              "std": float(col.std(ddof=1)) if col.size > 1 else None}
-            nees = np.array([f.nees for f in det if np.isfinite(f.nees)])
-            row["nees"] = {"mean": float(nees.mean()) if nees.size else None,
-                           "median": float(np.median(nees)) if nees.size else None}
+            row["nees"] = _nees_summary(det)
+            row["wrong_readings"] = sum(f.wrong_reading for f in det)
             bins.append(row)
+        far_bins = []
+        far = [f for f in self.frames if f.marker_in_view and f.distance_m >= BINS_M[-1][1]]
+        if far:
+            for lo in np.arange(BINS_M[-1][1], max(f.distance_m for f in far) + 1e-9, 100.0):
+                fr = [f for f in far if lo <= f.distance_m < lo + 100.0]
+                det = [f for f in fr if f.detected]
+                far_bins.append({"bin_m": [float(lo), float(lo) + 100.0], "frames": len(fr),
+                                 "detections": len(det),
+                                 "wrong_readings": sum(f.wrong_reading for f in det),
+                                 "nees": _nees_summary(det)})
         vis = sorted((f for f in self.frames if f.marker_in_view), key=lambda f: f.distance_m)
         detected = [f.distance_m for f in vis if f.detected]
         continuous = None
@@ -125,6 +161,8 @@ class Evaluation:
         free = self.runway_free_frames + sum(1 for f in self.frames if not f.runway_in_view)
         return {
             "bins": bins,
+            "far_bins": far_bins,
+            "wrong_readings": sum(f.wrong_reading for f in self.frames),
             "first_detection_m": max(detected) if detected else None,
             "continuous_from_m": continuous,
             "false_detections": self.false_detections + false_approach,
@@ -133,6 +171,12 @@ class Evaluation:
             "median_detect_ms": float(np.median(ms)) if ms else None,
             "missed": [[round(f.distance_m, 1), f.reason] for f in vis if not f.detected],
         }
+
+
+def _nees_summary(det: list[FrameResult]) -> dict[str, float | None]:
+    nees = np.array([f.nees for f in det if np.isfinite(f.nees)])
+    return {"mean": float(nees.mean()) if nees.size else None,
+            "median": float(np.median(nees)) if nees.size else None}
 
 
 def _fmt(v: float | None, nd: int = 3) -> str:
@@ -162,6 +206,7 @@ def format_table(summary: dict[str, Any]) -> str:
     lines.append(f"first detection: {_fmt(s['first_detection_m'], 1)} m; continuous from: "
                  f"{_fmt(s['continuous_from_m'], 1)} m; false detections: "
                  f"{s['false_detections']} of {s['runway_free_frames']} runway-free frames; "
+                 f"wrong readings: {s['wrong_readings']}; "
                  f"median detection time {_fmt(s['median_detect_ms'], 1)} ms")
     return "\n".join(lines)
 
@@ -231,7 +276,9 @@ def evaluate(scenario, seed: int | None = None, max_distance_m: float = 800.0,
             else float("nan")
         ev.frames.append(FrameResult(float(tr.distance_to_threshold_m),
                                      bool(np.all(tr.corners_visible)), bool(tr.runway_in_view),
-                                     ok, err, ms, det.reason, nees))
+                                     ok, err, ms, det.reason, nees,
+                                     corner_error_px(det.corners_px, tr.corners_px) if ok
+                                     else float("nan")))
         if progress is not None:
             progress(len(ev.frames))
         return None

@@ -33,7 +33,7 @@ import numpy as np
 from datasets.camera import Camera
 from vision.pose import PoseError, homography_from_points
 
-__all__ = ["RefineOptions", "Refined", "top_view", "refine_corners"]
+__all__ = ["RefineOptions", "Refined", "top_view", "refine_corners", "shifted_contrasts"]
 
 
 @dataclass(frozen=True)
@@ -367,15 +367,19 @@ def _contrast(tv: _TopView, marker) -> np.ndarray:
     """(B,) mean grey level inside the middle of each bar minus that of the brightest of the
     strips just outside its four sides (``-inf`` where the top view holds no part of them);
     rectangle means from integral images of the valid top view."""
+    bars = marker.bars
+    return _rect_contrast(tv, np.array([b.x_left_m for b in bars]),
+                          np.array([b.x_right_m for b in bars]),
+                          np.array([b.z_near_m for b in bars]), np.array([b.z_far_m for b in bars]))
+
+
+def _rect_contrast(tv: _TopView, xl: np.ndarray, xr: np.ndarray, zn: np.ndarray,
+                   zf: np.ndarray) -> np.ndarray:
+    """:func:`_contrast` of the rectangles ``[xl, xr] x [zn, zf]`` (m in R, any shape)."""
     valid = tv.valid.astype(np.float64)
     S_img = cv2.integral(np.where(tv.valid, tv.image, 0.0).astype(np.float64))
     S_n = cv2.integral(valid)
     hh, ww = tv.image.shape
-    bars = marker.bars
-    xl = np.array([b.x_left_m for b in bars])
-    xr = np.array([b.x_right_m for b in bars])
-    zn = np.array([b.z_near_m for b in bars])
-    zf = np.array([b.z_far_m for b in bars])
     W, L = xr - xl, zf - zn
     # inside, left, right, near and far strips: (5, B) rectangles in R
     x0 = np.stack([xl + 0.25 * W, xl - 0.35 * W, xr + 0.1 * W, xl + 0.2 * W, xl + 0.2 * W])
@@ -498,3 +502,41 @@ def refine_corners(gray: np.ndarray, camera: Camera, marker, H_RtoU: np.ndarray,
         H = homography_from_points(marker.corners_inR_m()[found][:, :, [0, 2]],
                                    corners[found])
     return Refined(corners, cov, H, sig)
+
+
+def shifted_contrasts(gray: np.ndarray, camera: Camera, marker, H_RtoU: np.ndarray,
+                      shifts_m: np.ndarray, options: RefineOptions = RefineOptions()
+                      ) -> np.ndarray:
+    """(S, B) contrast of every marker bar under the readings that move the marker by
+    ``shifts_m`` (S,) along ``x_R``: reading ``d`` takes what ``H_RtoU`` maps to ``x`` to be at
+    ``x + d``, so bar b is looked for at ``[x_left - d, x_right - d]`` of ``H_RtoU``'s plane.
+
+    The contrast is that of the bar confirmation of :func:`refine_corners` (mean grey level of
+    the bar's middle minus the brightest strip just outside its four sides, ``-inf`` where the
+    top view holds no part of them), on one top view covering every shifted marker at the
+    refinement's scale. Used to decide between readings of a partly refined marker that
+    confirm the same bars (``vision.detector``): under the right reading a bar that was not
+    refined (too small, worn) is still brighter than its surroundings; under a reading shifted
+    by whole bars some positions fall on plain ground or next to a bar.
+    """
+    o = options
+    bars = marker.bars
+    d = np.asarray(shifts_m, float).reshape(-1, 1)
+    xl = np.array([b.x_left_m for b in bars])[None, :] - d
+    xr = np.array([b.x_right_m for b in bars])[None, :] - d
+    zn = np.broadcast_to(np.array([b.z_near_m for b in bars]), xl.shape)
+    zf = np.broadcast_to(np.array([b.z_far_m for b in bars]), xl.shape)
+    wmax = float(np.max(xr - xl))
+    lmax = float(np.max(zf - zn))
+    x_lo, x_hi = float(xl.min()) - 0.5 * wmax, float(xr.max()) + 0.5 * wmax
+    z_lo, z_hi = float(zn.min()) - 0.3 * lmax, float(zf.max()) + 0.3 * lmax
+    xc, zc, e = 0.5 * (x_lo + x_hi), 0.5 * (z_lo + z_hi), 0.5
+    pts = _to_image(H_RtoU, np.array([xc - e, xc + e, xc, xc]), np.array([zc, zc, zc - e, zc + e]))
+    px_x = np.linalg.norm(pts[1] - pts[0]) / (2 * e)
+    px_z = np.linalg.norm(pts[3] - pts[2]) / (2 * e)
+    sx = float(np.clip(o.oversample * px_x, o.min_px_per_m, o.max_px_per_m))
+    sz = float(np.clip(o.oversample * px_z, o.min_px_per_m, o.max_px_per_m))
+    sx = min(sx, o.max_side_px / (x_hi - x_lo))
+    sz = min(sz, o.max_side_px / (z_hi - z_lo))
+    tv = top_view(gray, camera, H_RtoU, (x_lo, x_hi), (z_lo, z_hi), (sx, sz))
+    return _rect_contrast(tv, xl, xr, np.ascontiguousarray(zn), np.ascontiguousarray(zf))
