@@ -494,24 +494,44 @@ class IlsLoss(Fault):
 
 @dataclass(frozen=True)
 class FalseGlideslope(Fault):
-    """A false glide-slope lobe: the receiver tracks a lobe at ``lobe_factor`` times the path
-    angle. With the deviation ``dev = ddm / S`` (S = DDM per radian, 0.0875 / (0.12 theta)) and
-    the elevation ``e = theta + dev``, the output is ``S (e - lobe_factor theta)``, sign-reversed
-    for an even lobe factor (the reversed-sense lobe)."""
+    """A false glide-slope lobe: the receiver is on the false path at ``lobe_factor`` (k) times
+    the path angle theta.
+
+    Physics: the glide-slope DDM is periodic in elevation; besides the path at theta it has
+    false nulls near multiples k theta, with about the same angular sensitivity
+    ``S = 0.0875 / (0.12 theta)`` DDM/rad and the sense reversed on the even ones (fly-up
+    above the false path). Near the false path the receiver therefore reads a small, plausible
+    DDM ``sense_k S (e - k theta)``: nothing flags it and it is not saturated. (Reading the
+    deviation from k theta with the true path's linear law at an aircraft on the true path, as
+    this model once did, gives ``S (1 - k) theta`` = 0.73 DDM for k = 2: always at the 0.4
+    saturation, a bad value every filter rejects, i.e. a flagged loss, not a false lobe.)
+
+    The simulated aircraft flies the true path (its truth cannot move to k theta), so the fault
+    gives what the receiver indicates for the same angular deviation from the false path:
+    with ``dev = ddm / S`` the deviation from the true path, the output is
+    ``sense_k S dev = sense_k ddm`` (the receiver's own noise and bias included). For an even
+    lobe (the default, 2) the deviation is mirrored about the path: the indicated deviation is
+    the opposite of the true one, an error of twice the aircraft's deviation, never larger than
+    a plausible DDM; an odd lobe indicates like the true path (its danger is the aircraft's
+    position, which the simulator's truth cannot show). ``glide_path_deg`` only names the
+    installation's path angle (checked, kept for the files that give it): the mirrored DDM
+    does not depend on it."""
 
     glide_path_deg: float = 3.0
     lobe_factor: float = 2.0
     RECORD = IlsDeviation
     NAME = "ils.false_lobe"
 
+    def validate(self) -> None:
+        if not (math.isfinite(self.lobe_factor) and self.lobe_factor >= 2
+                and abs(self.lobe_factor - round(self.lobe_factor)) < 1e-9):
+            raise ValueError("ils.false_lobe lobe_factor must be an integer >= 2")
+        if not (math.isfinite(self.glide_path_deg) and 0.0 < self.glide_path_deg < 10.0):
+            raise ValueError("ils.false_lobe glide_path_deg must be within (0, 10)")
+
     def transform(self, rec, elapsed_s, run, ctx):
-        theta = math.radians(self.glide_path_deg)
-        S = 0.0875 / (0.12 * theta)
-        e = theta + rec.gs_ddm / S
-        ddm = S * (e - self.lobe_factor * theta)
-        if round(self.lobe_factor) % 2 == 0:
-            ddm = -ddm
-        return [replace(rec, gs_ddm=float(np.clip(ddm, -0.4, 0.4)))]
+        sense = -1.0 if round(self.lobe_factor) % 2 == 0 else 1.0
+        return [replace(rec, gs_ddm=sense * rec.gs_ddm)]
 
 
 # --- barometer ---------------------------------------------------------------------------------

@@ -46,15 +46,26 @@ filter follows.
 separation-only evidence must persist ``confirm_s`` (covariances are refreshed every
 ``covariance_period_s``, a fresh one against a stale one is not a fault). On a detection, the
 candidates are the monitored sensors whose sub-solution is consistent (every innovation ratio
-<= 1); the one with the largest evidence is excluded: its sub-solution becomes the published
-one and the sensor's records go to no filter for the rest of the run. The other solutions fused
-the faulty sensor and are dropped; by default no new sub-solutions are built
-(``rebuild_after_exclusion``), so afterwards the PLs are the fault-free bound of the published
-solution and a second fault is detected by the innovation tests only (alert, no exclusion).
-No candidate: the fault stays detected, not excluded (alert).
+<= 1) and whose evidence is > 1. Sensor ``j`` is excluded only when it is the one candidate
+*and* a test of ``j`` itself failed (its innovation test in the published solution, or the
+GNSS consistency test): a separation alone is symmetric, sub-solution ``j`` differs from the
+published one as much when ``j`` is faulty as when a sensor the sub-solution leans on without
+``j`` is (the published one hides that fault behind ``j``: ILS beam bends separate the
+GNSS-excluded sub-solution while GNSS holds the published one). Two candidates are ambiguous.
+Then the fault stays detected, not excluded, until the tests single one sensor out: an alert
+while an innovation test of the published solution fails; a separation-only detection enters
+the PLs with the measured separation (which bound every single-fault hypothesis). The
+excluded sensor's sub-solution becomes the published one and the sensor's records go to no
+filter for the rest of the run. The other solutions fused the faulty sensor and are dropped; by
+default no new sub-solutions are built (``rebuild_after_exclusion``), so afterwards the PLs are
+the fault-free bound of the published solution and a second fault is detected by the innovation
+tests only (alert, no exclusion); that detection disproves the PLs' fault-free assumption (a
+second fault, or a wrong exclusion), so its alert is held for the rest of the run
+(``latch_after_exclusion``).
 
 **Alerts** once the monitor has been available: a protection level above its alert limit or not
-computable, or a detected fault not excluded. Every decision is an
+computable, a detected fault not excluded (unless separation-only with the whole bank), or a
+latched alert. Every decision is an
 :class:`~fusion.outputs.IntegrityEvent` with the numbers behind it; ``docs/integrity.md`` has
 the derivation and the measured figures.
 """
@@ -165,6 +176,10 @@ class IntegrityOptions:
             default: measured, the doubly-excluded graph filters are not consistent enough
             (see ``docs/integrity.md``); without them the monitor continues with the published
             solution's innovation tests only (a second fault is detected, never excluded).
+        latch_after_exclusion: a fault detected after an exclusion that no sub-solution can
+            exclude keeps the alert for the rest of the run (not released by ``fault_cleared``):
+            the protection levels then assume the remaining sensors fault-free, which that
+            detection has disproved (a second fault, or the exclusion was the wrong one).
     """
 
     operation: str = "lpv-200"
@@ -190,6 +205,7 @@ class IntegrityOptions:
     gnss_consistency_window_s: float = 2.0
     gnss_consistency_false_alert_probability: float = 1e-5
     rebuild_after_exclusion: bool = False
+    latch_after_exclusion: bool = True
 
     def __post_init__(self) -> None:
         if self.operation not in OPERATIONS:
@@ -253,6 +269,7 @@ class _Integrity(config.Schema):
     gnss_consistency_window_s: float = pydantic.Field(2.0, gt=0, le=60, allow_inf_nan=False)
     gnss_consistency_false_alert_probability: float = pydantic.Field(1e-5, gt=0, lt=0.5, allow_inf_nan=False)
     rebuild_after_exclusion: bool = False
+    latch_after_exclusion: bool = True
 
 
 def load_integrity_options(source: str | Path | Mapping[str, Any]) -> IntegrityOptions:
@@ -353,11 +370,16 @@ def separation(x0_m: np.ndarray, P0_m2: np.ndarray, xj_m: np.ndarray, Pj_m2: np.
 
 def protection_levels(sigma0_m: np.ndarray, subs: list[Separation],
                       c: Coefficients) -> tuple[float, float, np.ndarray]:
-    """``(HPL, VPL, PL per axis)``: ``PL_q = max(K_ff,q s_0,q, max_j (T_j,q + K_md,q s_j,q))``,
-    ``HPL = hypot(PL_lat, PL_lon)``, ``VPL = PL_vert``."""
+    """``(HPL, VPL, PL per axis)``: ``PL_q = max(K_ff,q s_0,q, max_j (max(T_j,q, |dx_j,q|)
+    + K_md,q s_j,q))``, ``HPL = hypot(PL_lat, PL_lon)``, ``VPL = PL_vert``.
+
+    Under a fault of ``j`` the sub-solution ``j`` is fault-free and ``e_0 = e_j + dx_j``: while
+    undetected ``|dx_j| <= T_j``; a separation above its threshold (detected, not excluded)
+    enters with its measured size, so the PL still bounds the published error under every
+    single-fault hypothesis."""
     pl = np.asarray(c.k_ff) * np.asarray(sigma0_m, float)
     for s in subs:
-        pl = np.maximum(pl, s.threshold_m + np.asarray(c.k_md) * s.sigma_sub_m)
+        pl = np.maximum(pl, np.maximum(s.threshold_m, np.abs(s.dx_m)) + np.asarray(c.k_md) * s.sigma_sub_m)
     return float(math.hypot(pl[0], pl[1])), float(pl[2]), pl
 
 
@@ -578,6 +600,7 @@ class IntegrityMonitor:
         self._armed = False
         self._alert = False
         self._fault: dict[str, Any] | None = None  # the detected, not excluded fault
+        self._latched: str = ""  # reason of an alert held for the rest of the run
         self._inconsistent: set[str] = set()
         self._since: dict[str, int] = {}  # sensor -> first epoch of its current evidence > 1
         self._coeff_cache: dict[int, Coefficients] = {}
@@ -729,11 +752,20 @@ class IntegrityMonitor:
                 detected[j] = e
         if detected:
             self._on_detection(t_ns, detected, seps, ratios_pub, out)
+            if self._fault is not None:
+                self._fault["direct"] = any(r[0] > 1.0 for r in ratios_pub.values())
             if o.exclusion and self._fault is not None:
                 self._try_exclusion(t_ns, evidence, seps, ratios_pub, out)
                 if self._fault is None:  # excluded: the new bank's separations
                     seps = self._separations()
                     ratios_pub = self._ratios(t_ns)
+            if (self._fault is not None and self.excluded and not self._latched
+                    and o.latch_after_exclusion):
+                self._latched = (f"fault of {self._fault['sensor']} detected after excluding "
+                                 f"{', '.join(self.excluded)} (held for the rest of the run)")
+                out.append(self._event(t_ns, "alert_latched", self._fault["sensor"], self._latched,
+                                       {"excluded": list(self.excluded),
+                                        "evidence": dict(detected)}))
         elif self._fault is not None and not any(e > 1.0 for e in evidence.values()):
             out.append(self._event(t_ns, "fault_cleared", self._fault["sensor"],
                                    "every separation and innovation test passes again",
@@ -836,14 +868,27 @@ class IntegrityMonitor:
                 refused[j] = f"sub-solution inconsistent ({max(r, key=r.get)} ratio {worst:.2f})"
                 continue
             candidates[j] = evidence.get(j, 0.0)
-        if not candidates or max(candidates.values()) <= 1.0:
-            if self._fault is not None and not self._fault.get("refused"):
-                self._fault["refused"] = True
-                out.append(self._event(t_ns, "exclusion_failed", self._fault["sensor"],
-                                       "no consistent sub-solution explains the fault yet",
+        plausible = [j for j, e in candidates.items() if e > 1.0]
+        why = ""
+        if not plausible:
+            why = "no consistent sub-solution explains the fault yet"
+        elif len(plausible) > 1:
+            # two self-consistent explanations (e.g. GNSS and ILS disagree and nothing else
+            # observes the axis): excluding either could publish the faulty one
+            why = f"ambiguous: the sub-solutions without {' and without '.join(sorted(plausible))} are both consistent"
+        elif ratios_pub.get(plausible[0], (0.0,))[0] <= 1.0:
+            # separation only: sub-solution j differs from the published one, but that is also
+            # what a fault of a sensor the sub-solution leans on without j looks like (the
+            # published one hides it behind j): no test of j itself failed
+            why = (f"separation only: no innovation test of {plausible[0]} failed, the sub-solution "
+                   f"without it may be the faulty one")
+        if why:
+            if self._fault is not None and self._fault.get("refused") != why:
+                self._fault["refused"] = why
+                out.append(self._event(t_ns, "exclusion_failed", self._fault["sensor"], why,
                                        {"refused": refused, "candidates": candidates}))
             return
-        k = max(candidates, key=candidates.get)  # type: ignore[arg-type]
+        k = plausible[0]
         self._exclude(k, t_ns, candidates, refused, seps.get(k), out)
 
     def _exclude(self, k: str, t_ns: int, candidates: dict[str, float], refused: dict[str, str],
@@ -916,8 +961,14 @@ class IntegrityMonitor:
                 reason = f"HPL {hpl:.2f} m above HAL {self.hal_m:g} m"
             elif vpl > self.val_m:
                 reason = f"VPL {vpl:.2f} m above VAL {self.val_m:g} m"
-            elif self._fault is not None:
+            elif self._fault is not None and (self._fault.get("direct", True) or self.excluded
+                                              or len(seps) < len(self.options.monitored)):
+                # a failed innovation test: the published solution fuses a measurement the
+                # PLs' hypotheses do not bound (a separation-only detection with every
+                # sub-solution in the bank is bounded: the PLs take the measured separation)
                 reason = f"fault of {self._fault['sensor']} detected, not excluded"
+            elif self._latched:
+                reason = self._latched
         alert = bool(reason)
         if alert != self._alert:
             self._alert = alert

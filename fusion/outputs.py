@@ -255,7 +255,8 @@ class IntegrityEvent(_DeepOutput):
         t_ns: IMU time of the decision.
         kind: ``available``, ``fault_detected``, ``sensor_excluded``, ``exclusion_failed``,
             ``fault_cleared``, ``alert``, ``alert_cleared``, ``innovation_inconsistent``,
-            ``innovation_consistent``, ``sub_solution_reset``, ``sub_solution_initialised``.
+            ``innovation_consistent``, ``sub_solution_reset``, ``sub_solution_initialised``,
+            ``alert_latched`` (an alert held for the rest of the run after an exclusion).
         sensor: the sensor concerned (``""`` when none).
         reason: words for a log.
         values: the numbers behind the decision (test statistics, thresholds, PLs, ...).

@@ -139,14 +139,25 @@ def test_ils_faults(run):
              if isinstance(r, IlsDeviation)]
     late = [r for r in quiet if (r.t_ns - ctx.t0_ns) / 1e9 >= 5]
     assert all(r.gs_valid for r in late) and len({r.gs_ddm for r in late}) == 1
-    # on the true path (ddm 0) a false lobe at 2 theta reads as far off, with reversed sense;
-    # on the lobe itself (elevation 2 theta) it reads as on the path
+    # a false lobe at 2 theta (reversed sense): on the false path the receiver reads a small,
+    # unsaturated DDM with the sense reversed, so for the aircraft's deviation about the true
+    # path it indicates the mirrored deviation (not a saturated bad value the filters reject)
     lobe = fm.FalseGlideslope(glide_path_deg=3.0, lobe_factor=2.0)
-    S = 0.0875 / (0.12 * np.radians(3.0))
-    on_path = lobe.apply([IlsDeviation(0, 0.0, 0.0)], ctx)[0]
-    on_lobe = lobe.apply([IlsDeviation(0, 0.0, S * np.radians(3.0))], ctx)[0]
-    assert on_path.gs_ddm == pytest.approx(0.4) and on_lobe.gs_ddm == pytest.approx(0.0, abs=1e-12)
-    assert len([r for r in _apply(res, ctx, lobe) if isinstance(r, IlsDeviation)]) == len(ils)
+    above = lobe.apply([IlsDeviation(0, 0.0, 0.03)], ctx)[0]
+    assert above.gs_ddm == pytest.approx(-0.03) and above.gs_valid and above.loc_ddm == 0.0
+    lobed = [r for r in _apply(res, ctx, lobe) if isinstance(r, IlsDeviation)]
+    assert len(lobed) == len(ils)
+    late = [(a, b) for a, b in zip(ils, lobed) if a.gs_ddm != b.gs_ddm]
+    assert late, "the window must change some glide-slope records"
+    from datasets.runway import DDM_SATURATION
+    for a, b in late:
+        assert b.gs_ddm == pytest.approx(-a.gs_ddm) and abs(b.gs_ddm) < DDM_SATURATION
+        assert b.gs_valid and b.loc_ddm == a.loc_ddm
+    assert max(abs(b.gs_ddm) for _, b in late) < 0.2  # plausible: within the indicator's scale
+    # an odd lobe keeps the sense; a non-integer lobe is no lobe
+    assert fm.FalseGlideslope(lobe_factor=3.0).apply([IlsDeviation(0, 0.0, 0.03)], ctx)[0].gs_ddm == 0.03
+    with pytest.raises(ValueError):
+        fm.FalseGlideslope(lobe_factor=2.5).apply([IlsDeviation(0, 0.0, 0.03)], ctx)
     bends = [r for r in _apply(res, ctx, fm.BeamBends(gs_amplitude_ddm=0.03)) if isinstance(r, IlsDeviation)]
     d = np.array([b.gs_ddm - a.gs_ddm for a, b in zip(ils, bends)])
     assert 0.025 < np.abs(d).max() <= 0.03 + 1e-12

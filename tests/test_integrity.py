@@ -1,5 +1,6 @@
 """The integrity monitor: the maths against hand computations, options, and end-to-end runs of
-the bank on simulated approaches (nominal, GNSS loss, GNSS step and ramp, baro step)."""
+the bank on simulated approaches (nominal, GNSS loss, GNSS step and ramp, baro step, ILS beam
+bends and glide-slope bias)."""
 import functools
 import json
 import math
@@ -16,7 +17,7 @@ from datasets.records import GnssFix, GnssFixType, ImuSample
 from datasets.scenario import load_scenario
 from datasets.simulator import simulate
 from faults.context import context_for_simulation
-from faults.models import BaroStep, GnssRamp, GnssStep, Window, apply_faults
+from faults.models import BaroStep, BeamBends, GnssRamp, GnssStep, IlsBias, Window, apply_faults
 from fusion import evaluation
 from fusion.integrity import (
     ALERT_LIMITS, EXCLUDED_REASON, GnssConsistency, InnovationWindow, IntegrityMonitor,
@@ -425,3 +426,147 @@ def test_rebuild_after_exclusion_replays_the_history_into_new_sub_solutions():
     after = [o for o in outs if isinstance(o, IntegrityStatus) and o.t_ns > ex.t_ns]
     assert after and all(set(s.test_statistic) == {"baro"} for s in after)
     assert "-baro-gnss" in mon.cost_summary()
+
+
+# --------------------------------------------------------------------------------------------
+# identification: which sub-solution explains the fault (issue #6)
+# --------------------------------------------------------------------------------------------
+class _FakeSub:
+    """A sub-solution as ``_try_exclusion`` sees it: initialised, with innovation ratios."""
+
+    def __init__(self, name, ratios):
+        self.name, self.initialised, self.last, self.cpu_s = name, True, object(), 0.0
+        self._r = {s: (r, 0.0, 1) for s, r in ratios.items()}
+
+    def ratios(self, t_ns):
+        return dict(self._r)
+
+
+def _bank(sub_ratios):
+    res = _sim("septfonds-wide", 11)
+    sc = res.scenario
+    mon = IntegrityMonitor(FusionOptions(), IntegrityOptions(), sc.runway, res.metadata,
+                           {c.camera.name: c.camera for c in sc.cameras})
+    mon.subs = {j: _FakeSub(f"-{j}", r) for j, r in sub_ratios.items()}
+    mon._fault = {"sensor": "gnss", "t_ns": 0}
+    return mon
+
+
+OK = {"gnss": 0.1, "ils": 0.1, "baro": 0.1, "vision": 0.0}
+
+
+def _pub(**r):
+    return {s: (r.get(s, 0.1), 0.0, 1) for s in ("gnss", "ils", "baro", "vision")}
+
+
+def test_a_separation_alone_excludes_nothing():
+    """ILS beam bends, the first seconds: the GNSS-excluded sub-solution follows the bent ILS
+    and separates from the published one (which GNSS holds), while every innovation test still
+    passes. That is also what a GNSS fault looks like: no exclusion, the fault stays detected."""
+    mon = _bank({"gnss": OK, "ils": OK, "baro": OK, "vision": OK})
+    out = []
+    mon._try_exclusion(0, {"gnss": 1.8, "ils": 0.76, "baro": 0.2, "vision": 0.0}, {},
+                       _pub(ils=0.76), out)
+    assert mon.excluded == [] and mon._fault is not None
+    assert [e.kind for e in out] == ["exclusion_failed"] and "separation only" in out[0].reason
+    out = []  # the same again: no repeated event
+    mon._try_exclusion(1, {"gnss": 1.9, "ils": 0.8, "baro": 0.2, "vision": 0.0}, {}, _pub(ils=0.8), out)
+    assert out == [] and mon.excluded == []
+
+
+def test_the_sensor_whose_own_test_fails_is_excluded_once_alone():
+    """Later: the ILS innovation test of the published solution fails, the GNSS-excluded
+    sub-solution (which fused the ILS) has become inconsistent: the ILS is excluded."""
+    mon = _bank({"gnss": {**OK, "baro": 1.26}, "ils": OK, "baro": {**OK, "ils": 1.17},
+                 "vision": {**OK, "ils": 1.22}})
+    out = []
+    mon._try_exclusion(0, {"gnss": 1.22, "ils": 1.22, "baro": 0.2, "vision": 0.0}, {},
+                       _pub(ils=1.22), out)
+    assert mon.excluded == ["ils"] and mon.published.name == "-ils"
+    ex = [e for e in out if e.kind == "sensor_excluded"]
+    assert len(ex) == 1 and set(ex[0].values["refused"]) == {"gnss", "baro", "vision"}
+
+
+def test_two_consistent_explanations_exclude_neither():
+    """GNSS separation and an ILS innovation failure with both sub-solutions consistent (a
+    coherent GNSS pull-off the published solution follows looks the same as a bent ILS)."""
+    mon = _bank({"gnss": OK, "ils": OK, "baro": {**OK, "ils": 2.0}, "vision": {**OK, "ils": 2.0}})
+    out = []
+    mon._try_exclusion(0, {"gnss": 1.5, "ils": 1.3, "baro": 0.1, "vision": 0.0}, {},
+                       _pub(ils=1.3), out)
+    assert mon.excluded == [] and [e.kind for e in out] == ["exclusion_failed"]
+    assert "ambiguous" in out[0].reason
+
+
+def test_a_gnss_step_is_still_excluded_at_once():
+    mon = _bank({"gnss": OK, "ils": {**OK, "gnss": 5.0}, "baro": {**OK, "gnss": 5.0},
+                 "vision": {**OK, "gnss": 5.0}})
+    out = []
+    mon._try_exclusion(0, {"gnss": 9.0, "ils": 0.1, "baro": 0.1, "vision": 0.0}, {},
+                       _pub(gnss=9.0), out)
+    assert mon.excluded == ["gnss"]
+
+
+def _ils_fault_run(seed, fault):
+    res = _sim("septfonds-wide", seed)
+    faulty = apply_faults(res.records, [fault], context_for_simulation(res))
+    mon, outs = _run(res, faulty)
+    return res, mon, outs
+
+
+def test_ils_beam_bends_are_attributed_to_the_ils_without_misleading_information():
+    """Beam bends over the whole approach (the built-in ils-beam-bends). Before issue #6 the
+    GNSS was excluded on the separation of the GNSS-excluded sub-solution, the published
+    solution then followed the bent ILS: horizontal error up to ~70 m above the PL, no alert."""
+    res, mon, outs = _ils_fault_run(17, BeamBends(gs_amplitude_ddm=0.02, loc_amplitude_ddm=0.005,
+                                                  wavelength_m=300.0))
+    assert mon.excluded == ["ils"], [(e.kind, e.sensor, e.reason) for e in _events(outs)]
+    ex = _exclusion(outs, "ils")
+    failed = _events(outs, "exclusion_failed")
+    # the detection came first, from the separation alone; until the exclusion the PLs took
+    # the measured separation of the GNSS-excluded sub-solution (or the monitor alerted)
+    assert failed and failed[0].t_ns < ex.t_ns and "separation only" in failed[0].reason
+    statuses = [o for o in outs if isinstance(o, IntegrityStatus)]
+    between = [s for s in statuses if failed[0].t_ns <= s.t_ns < ex.t_ns]
+    assert between
+    for s in between:
+        dx = s.separation_m["gnss"]
+        assert s.alert or (s.hpl_m >= math.hypot(dx[0], dx[1]) and s.vpl_m >= abs(dx[2]))
+    assert not any(s.alert for s in statuses if s.t_ns > ex.t_ns)
+    bad, worst = _misleading(res, outs)
+    assert bad == 0 and worst < 1.0
+
+
+def test_ils_glideslope_bias_is_attributed_to_the_ils():
+    res, mon, outs = _ils_fault_run(17, IlsBias(window=Window(from_distance_m=ONSET_M),
+                                                loc_ddm=0.01, gs_ddm=0.02))
+    ex = _exclusion(outs, "ils")
+    assert 0 < ex.t_ns - _onset_ns(res) <= 2 * NS
+    bad, _ = _misleading(res, outs)
+    assert bad == 0
+    _accuracy_targets_met(res, outs)
+
+
+def test_a_detection_after_an_exclusion_holds_the_alert():
+    """GNSS step at 600 m (excluded), then a short baro step (500-420 m): the GNSS-free published
+    solution's baro test fails with no sub-solution left. The N = 0 PLs assume the rest
+    fault-free, which that disproves: the alert stays on after the baro test passes again;
+    without the latch it clears."""
+    res = _sim("septfonds-wide", 14)
+    faults = [GnssStep(window=Window(from_distance_m=ONSET_M), offset_inN_m=(10.0, 0.0, 0.0)),
+              BaroStep(window=Window(from_distance_m=500.0, to_distance_m=420.0), offset_m=10.0)]
+    faulty = apply_faults(res.records, faults, context_for_simulation(res))
+    end = _onset_ns(res, 300.0)
+    faulty = [r for r in faulty if r.t_ns <= end]
+    runs = {}
+    for latch in (True, False):
+        mon, outs = _run(res, faulty, IntegrityOptions(latch_after_exclusion=latch))
+        assert mon.excluded == ["gnss"]
+        ex = _exclusion(outs, "gnss")
+        last = [o for o in outs if isinstance(o, IntegrityStatus)][-1]
+        runs[latch] = (ex, _events(outs, "alert_latched"), _events(outs, "fault_cleared"), last)
+    ex, latched, cleared, last = runs[True]
+    assert len(latched) == 1 and latched[0].sensor == "baro" and latched[0].t_ns > ex.t_ns
+    assert cleared and last.alert  # the baro test passed again, the alert held
+    ex, latched, cleared, last = runs[False]
+    assert not latched and cleared and not last.alert
