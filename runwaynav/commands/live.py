@@ -832,7 +832,6 @@ class LiveSession:
             self._unwritten.extend(outs)
             if len(self._unwritten) >= MAX_UNWRITTEN:
                 self._flush()
-        self._trim_filter_lists()
 
     def _flush(self) -> None:
         """Write the outputs kept back (done when no packet is waiting, so that writing never
@@ -841,13 +840,6 @@ class LiveSession:
             for o in self._unwritten:
                 self.writer.write(o)
         self._unwritten.clear()
-
-    def _trim_filter_lists(self) -> None:
-        """The filter keeps per-update timings in plain lists; a live session must not grow."""
-        for name in ("update_ms", "output_ms"):
-            lst = getattr(self.filt, name, None)
-            if isinstance(lst, list) and len(lst) > 20_000:
-                del lst[:-10_000]
 
     def _on_event(self, ev: Any) -> None:
         self.link_events[ev.kind] += 1
