@@ -10,10 +10,14 @@ Every frame comes with an honest capture time on the *source* clock:
   gives nothing better), with the grab latency left to the clock map's offset.
 
 :class:`ClockMap` maps source times onto the autopilot's clock, ``t_ap = offset + (1 + drift) *
-t_src``, estimated by a robust line fit through pairs of the same events on both clocks (the
-exposure time of frame k in the video and the autopilot's CAMERA_TRIGGER of frame k; or
-TIMESYNC / SYSTEM_TIME pairs), with the offset's standard uncertainty reported. A known fixed
-offset can be given instead.
+t_src``, estimated by a robust line fit through pairs of the same events on both clocks (a
+frame's time in the video and the autopilot's CAMERA_TRIGGER of it; or TIMESYNC / SYSTEM_TIME
+pairs), with the offset's standard uncertainty reported. A known fixed offset can be given
+instead. :func:`pair_triggers` makes the frame / trigger pairs (``runwaynav live --video`` and
+``runwaynav analyze --video``): from the triggers' sequence numbers and times, then the nearest
+trigger in mapped time, so that dropped frames and lost, duplicated or jittered triggers do not
+shift the pairs; :meth:`FrameSource.frame_times_ns` gives a recorded source's frame times
+without keeping its images.
 """
 from __future__ import annotations
 
@@ -63,6 +67,17 @@ class FrameSource(abc.ABC):
     def __iter__(self) -> Iterator[VideoFrame]:
         return self.frames()
 
+    def frame_times_ns(self) -> list[int]:
+        """The capture time of every frame, in order, without keeping the images (a recorded
+        source only: for post-flight synchronisation before the frames are processed).
+
+        Raises:
+            DatasetError: a live source (its frames have no times before they are grabbed), or
+                a damaged source.
+        """
+        raise DatasetError(self.name, "a live camera or stream has no recorded frame times: "
+                           "give a video file or an image folder")
+
     def close(self) -> None:
         """Release the source."""
 
@@ -88,9 +103,22 @@ class VideoFileSource(FrameSource):
             raise DatasetError(self.path, "OpenCV cannot open this as a video")
         self.fps = float(self._cap.get(cv2.CAP_PROP_FPS)) or float("nan")
 
-    def frames(self) -> Iterator[VideoFrame]:
+    def _time_ns(self, cap: object, index: int, last: int | None) -> int:
+        """The presentation time of the frame just grabbed / read from ``cap``, ns."""
         import cv2
 
+        ms = float(cap.get(cv2.CAP_PROP_POS_MSEC))  # type: ignore[attr-defined]
+        if not math.isfinite(ms) or ms < 0:
+            raise DatasetError(self.path, f"frame {index} has no presentation time", index)
+        t = int(round(ms * 1e6))
+        if last is not None and t <= last:
+            if math.isfinite(self.fps) and self.fps > 0:
+                t = last + int(round(1e9 / self.fps))  # some containers repeat the last pts
+            else:
+                raise DatasetError(self.path, f"frame {index} time does not increase", index)
+        return t
+
+    def frames(self) -> Iterator[VideoFrame]:
         index, last = 0, None
         while True:
             ok, image = self._cap.read()
@@ -98,18 +126,27 @@ class VideoFileSource(FrameSource):
                 if index == 0:
                     raise DatasetError(self.path, "no frame could be decoded")
                 return
-            ms = float(self._cap.get(cv2.CAP_PROP_POS_MSEC))
-            if not math.isfinite(ms) or ms < 0:
-                raise DatasetError(self.path, f"frame {index} has no presentation time", index)
-            t = int(round(ms * 1e6))
-            if last is not None and t <= last:
-                if math.isfinite(self.fps) and self.fps > 0:
-                    t = last + int(round(1e9 / self.fps))  # some containers repeat the last pts
-                else:
-                    raise DatasetError(self.path, f"frame {index} time does not increase", index)
-            last = t
-            yield VideoFrame(index, t, image, "container")
+            last = self._time_ns(self._cap, index, last)
+            yield VideoFrame(index, last, image, "container")
             index += 1
+
+    def frame_times_ns(self) -> list[int]:
+        """Every frame's time, read without decoding the images (a capture of its own: the
+        frames of :meth:`frames` are not consumed); the same times :meth:`frames` gives."""
+        import cv2
+
+        cap = cv2.VideoCapture(str(self.path))
+        try:
+            times: list[int] = []
+            last = None
+            while cap.grab():
+                last = self._time_ns(cap, len(times), last)
+                times.append(last)
+        finally:
+            cap.release()
+        if not times:
+            raise DatasetError(self.path, "no frame could be decoded")
+        return times
 
     def close(self) -> None:
         self._cap.release()
@@ -177,6 +214,9 @@ class ImageFolderSource(FrameSource):
         except UnicodeDecodeError as exc:
             raise DatasetError(path, "not a text CSV file") from exc
         return out
+
+    def frame_times_ns(self) -> list[int]:
+        return [int(t) for t, _ in self._items]
 
     def frames(self) -> Iterator[VideoFrame]:
         import cv2
@@ -271,6 +311,12 @@ class ClockMap:
         Raises:
             ValueError: fewer than 2 pairs (3 with drift), or non-finite times.
         """
+        return cls.fit_with_mask(t_src_ns, t_ap_ns, with_drift, outlier_sigma)[0]
+
+    @classmethod
+    def fit_with_mask(cls, t_src_ns: Sequence[int], t_ap_ns: Sequence[int], with_drift: bool = True,
+                      outlier_sigma: float = 4.0) -> tuple["ClockMap", np.ndarray]:
+        """:meth:`fit`, and which pairs it kept (bool mask; False: an outlier)."""
         x = np.asarray(t_src_ns, dtype=np.float64)
         y = np.asarray(t_ap_ns, dtype=np.float64)
         need = 3 if with_drift else 2
@@ -283,37 +329,304 @@ class ClockMap:
         for _ in range(10):
             xs, ys = x[keep] - x0, y[keep] - x[keep]
             if with_drift:
-                A = np.vstack([np.ones_like(xs), xs]).T
+                # the slope in seconds: with ns the two columns differ by ~1e12 over an hour and
+                # lstsq's default rcond drops the constant one
+                A = np.vstack([np.ones_like(xs), xs / 1e9]).T
                 coef, *_ = np.linalg.lstsq(A, ys, rcond=None)
+                coef[1] /= 1e9
                 pred = coef[0] + coef[1] * (x - x0)
             else:
                 coef = np.array([np.mean(ys), 0.0])
                 pred = np.full_like(x, coef[0])
             r = (y - x) - pred
             sigma = float(np.std(r[keep], ddof=len(coef) if with_drift else 1)) if keep.sum() > need else 0.0
-            new = np.abs(r) <= max(outlier_sigma * sigma, 1.0)  # 1 ns floor for exact pairs
+            new = np.abs(r) <= max(outlier_sigma * sigma, 1000.0)  # floor: 1 us, MAVLink resolution
             if np.array_equal(new, keep) or new.sum() < need:
                 break
             keep = new
         n = int(keep.sum())
         a, b = float(coef[0]), float(coef[1])
         return cls(offset_ns=a - b * x0, drift=b, offset_sigma_ns=sigma / math.sqrt(max(n, 1)),
-                   residual_rms_ns=sigma, pairs_used=n)
+                   residual_rms_ns=sigma, pairs_used=n), keep
 
 
-def pair_by_sequence(frames_t_src_ns: Sequence[int], trigger_seq: Sequence[int],
-                     trigger_t_ap_ns: Sequence[int], first_seq: int | None = None) -> tuple[list[int], list[int]]:
-    """Pairs (source time, autopilot time) of frame k with the trigger of sequence
-    ``first_seq + k`` (default: the first trigger's sequence)."""
-    if len(trigger_seq) != len(trigger_t_ap_ns):
+#: a trigger repeating the sequence number of an earlier one within this time is the same
+#: trigger received twice (a re-sent or duplicated message), ns
+DUPLICATE_TRIGGER_NS = 1_000_000
+#: largest believable rate difference of two clocks (crystals: ~100 ppm); beyond it the pairs
+#: are not of the same events
+MAX_CLOCK_DRIFT = 1e-3
+
+
+@dataclass(frozen=True)
+class TriggerPairing:
+    """What :func:`pair_triggers` made of a video's frames and the autopilot's camera triggers.
+
+    Every frame is in exactly one of: paired (``pairs_used``), ``outliers`` (paired, refused by
+    the robust fit), ``ambiguous`` (two triggers within the tolerance, or one trigger nearest
+    to two frames), ``frames_without_trigger`` (inside the triggers' span: a trigger was lost),
+    ``frames_outside`` (before the first or after the last trigger). Every trigger received is
+    paired, an outlier's, a candidate of an ambiguous frame, ``duplicate_triggers`` (its
+    sequence number received again), ``triggers_without_frame`` (inside the video's span: a
+    frame was dropped) or ``triggers_outside`` (before the first or after the last frame).
+
+    Attributes:
+        clock: the source -> autopilot map fitted through the kept pairs (None: ``reason``).
+        reason: why there is no clock ("" when there is one).
+        frame_pos, trigger_seq, t_src_ns, t_ap_ns: the kept pairs (position of the frame in
+            the list given, the trigger's sequence number and both times).
+        period_ns: the trigger period on the autopilot's clock (NaN when unknown).
+        tolerance_ns: how far from its expected time a frame's trigger may be.
+        first_seq: the trigger taken as the first frame's.
+    """
+
+    clock: ClockMap | None
+    reason: str
+    frame_pos: tuple[int, ...]
+    trigger_seq: tuple[int, ...]
+    t_src_ns: tuple[int, ...]
+    t_ap_ns: tuple[int, ...]
+    period_ns: float
+    tolerance_ns: float
+    first_seq: int | None
+    frames: int
+    triggers: int
+    duplicate_triggers: int = 0
+    ambiguous: int = 0
+    outliers: int = 0
+    frames_without_trigger: int = 0
+    frames_outside: int = 0
+    triggers_without_frame: int = 0
+    triggers_outside: int = 0
+
+    @property
+    def pairs_used(self) -> int:
+        return len(self.frame_pos)
+
+    @property
+    def pairs_rejected(self) -> int:
+        """Candidate pairs refused: ambiguous ones and the fit's outliers."""
+        return self.ambiguous + self.outliers
+
+    def summary(self) -> dict[str, object]:
+        """JSON-ready counts and the clock (ms)."""
+        c = self.clock
+        return {
+            "frames": self.frames, "triggers": self.triggers, "first_seq": self.first_seq,
+            "period_ms": self.period_ns / 1e6 if math.isfinite(self.period_ns) else None,
+            "tolerance_ms": self.tolerance_ns / 1e6 if math.isfinite(self.tolerance_ns) else None,
+            "pairs_used": self.pairs_used, "pairs_rejected": self.pairs_rejected,
+            "ambiguous": self.ambiguous, "outliers": self.outliers,
+            "duplicate_triggers": self.duplicate_triggers,
+            "frames_without_trigger": self.frames_without_trigger,
+            "frames_outside_triggers": self.frames_outside,
+            "triggers_without_frame": self.triggers_without_frame,
+            "triggers_outside_video": self.triggers_outside,
+            "offset_ms": c.offset_ns / 1e6 if c else None,
+            "offset_sigma_ms": c.offset_sigma_ns / 1e6 if c else None,
+            "drift_ppm": c.drift * 1e6 if c else None,
+            "residual_rms_ms": c.residual_rms_ns / 1e6 if c else None,
+            "reason": self.reason,
+        }
+
+
+def pair_triggers(frames_t_src_ns: Sequence[int], trigger_seq: Sequence[int],
+                  trigger_t_ap_ns: Sequence[int], *, first_seq: int | None = None,
+                  tolerance: float = 0.3, with_drift: bool = True, min_pairs: int = 3,
+                  outlier_sigma: float = 4.0) -> TriggerPairing:
+    """Pair a video's frames with the autopilot's camera triggers and fit the clock through them,
+    surviving dropped frames, dropped and duplicated triggers and jitter.
+
+    1. Triggers with a sequence number already received within :data:`DUPLICATE_TRIGGER_NS` are
+       the same trigger twice: dropped (counted).
+    2. The trigger period ``P`` and line ``t_ap = a + P seq`` from the sequence numbers and times
+       (median step per sequence number, then a least-squares line through the triggers within
+       ``P/4`` of it): a lost trigger is a gap in the sequence, not a shift. The frames' median
+       spacing must be ``P`` within -20 / +25 % (one trigger per frame), else no clock.
+    3. The anchor: the first frame is the exposure of trigger ``first_seq`` (default: the lowest
+       sequence number received), so its expected autopilot time is ``a + P first_seq``.
+    4. The frames in order, each matched to the one trigger within ``tolerance * P`` of its time
+       mapped by the line fitted through the pairs so far (offset; with ``with_drift`` also the
+       rate once the pairs span ten periods). A dropped frame leaves a gap in the frame times
+       (they are honest) and no trigger moves.
+    5. The robust fit (:meth:`ClockMap.fit`) through those pairs, then every frame matched again
+       with it: no trigger within the tolerance, two triggers within it, or one trigger nearest
+       to two frames leave the frame unpaired (counted); the final fit drops > ``outlier_sigma``
+       pairs (counted as outliers).
+    6. No clock (``reason`` says why) when fewer than ``min_pairs`` pairs remain, fewer than
+       half of the frames inside the triggers' span pair, or the pairs do not lie on one clock
+       line (rate beyond :data:`MAX_CLOCK_DRIFT`, or a scatter above a third of the tolerance).
+
+    What no pairing can see: a first frame that is not ``first_seq``'s exposure (the video
+    started late, or the log holds triggers of an earlier recording) shifts every pair by whole
+    periods; and a container that re-times its frames at a constant rate hides dropped frames
+    (every later frame is then paired one trigger early).
+
+    Args:
+        frames_t_src_ns: the frames' capture times on the source clock, strictly increasing.
+        trigger_seq, trigger_t_ap_ns: the triggers' sequence numbers and autopilot times.
+        first_seq: sequence number of the first frame's trigger (default: the lowest received).
+        tolerance: how far from the expected time a trigger may be, as a fraction of the
+            period (0 < tolerance < 0.5; default 0.3).
+        with_drift: fit the rate difference as well as the offset.
+        min_pairs: fewest pairs for a clock (at least 2, 3 with drift).
+
+    Raises:
+        ValueError: inputs of unequal length, frame times not strictly increasing, a tolerance
+            outside (0, 0.5).
+    """
+    x = np.asarray(frames_t_src_ns, dtype=np.int64).reshape(-1)
+    seq_in = np.asarray(trigger_seq, dtype=np.int64).reshape(-1)
+    t_in = np.asarray(trigger_t_ap_ns, dtype=np.int64).reshape(-1)
+    if len(seq_in) != len(t_in):
         raise ValueError("trigger sequences and times differ in length")
-    if not len(trigger_seq):
-        return [], []
-    base = int(trigger_seq[0]) if first_seq is None else int(first_seq)
-    by_seq = {int(s): int(t) for s, t in zip(trigger_seq, trigger_t_ap_ns)}
-    src, ap = [], []
-    for k, t in enumerate(frames_t_src_ns):
-        if base + k in by_seq:
-            src.append(int(t))
-            ap.append(by_seq[base + k])
-    return src, ap
+    if len(x) > 1 and not np.all(np.diff(x) > 0):
+        raise ValueError("frame times must be strictly increasing")
+    if not 0.0 < tolerance < 0.5:
+        raise ValueError(f"tolerance must be within (0, 0.5) of the period, got {tolerance}")
+    min_pairs = max(int(min_pairs), 3 if with_drift else 2)
+    counts: dict[str, int] = {}
+
+    def result(clock: ClockMap | None, reason: str, period: float = math.nan,
+               pairs: Sequence[tuple[int, int, int, int]] = ()) -> TriggerPairing:
+        cols = list(zip(*pairs)) if pairs else [(), (), (), ()]
+        return TriggerPairing(clock, reason, *(tuple(int(v) for v in c) for c in cols),
+                              period_ns=period, tolerance_ns=tolerance * period,
+                              first_seq=first_seq, frames=len(x), triggers=len(seq_in), **counts)
+
+    if not len(x):
+        return result(None, "the video has no frames")
+    if not len(seq_in):
+        return result(None, "the log has no camera triggers")
+    # 1. the same trigger received twice
+    order = np.lexsort((t_in, seq_in))
+    kept: list[int] = []
+    dup = 0
+    for i in order:
+        j = kept[-1] if kept else None
+        if j is not None and seq_in[i] == seq_in[j] and abs(int(t_in[i]) - int(t_in[j])) <= \
+                DUPLICATE_TRIGGER_NS:
+            dup += 1
+            continue
+        kept.append(int(i))
+    counts["duplicate_triggers"] = dup
+    seq, t = seq_in[kept], t_in[kept]
+    # 2. the trigger period and line from the sequence numbers
+    useq, first = np.unique(seq, return_index=True)
+    ut = t[first].astype(np.float64)
+    if len(useq) < 2:
+        return result(None, f"only one trigger (seq {int(useq[0])}): no trigger period")
+    steps = np.diff(ut) / np.diff(useq).astype(np.float64)
+    period = float(np.median(steps))
+    if not period > 0:
+        return result(None, "the trigger times do not increase with their sequence numbers")
+    s_mid = float(np.median(useq))
+    a = float(np.median(ut - period * (useq - s_mid)))
+    inl = np.abs(ut - (a + period * (useq - s_mid))) < 0.25 * period
+    if inl.sum() >= 2:
+        slope, a = np.polyfit(useq[inl] - s_mid, ut[inl], 1)
+        if slope > 0:
+            period = float(slope)
+    tol = tolerance * period
+    if len(x) > 1:
+        frame_period = float(np.median(np.diff(x)))
+        if not 0.8 <= frame_period / period <= 1.25:
+            return result(None, f"the frames are {frame_period / 1e6:.1f} ms apart but the "
+                          f"triggers {period / 1e6:.1f} ms: not one trigger per frame", period)
+    # 3. the anchor
+    s0 = int(useq[0]) if first_seq is None else int(first_seq)
+    by_time = np.argsort(t, kind="stable")
+    t_sorted = t[by_time].astype(np.float64)
+
+    def candidates(pred: float) -> np.ndarray:
+        lo = np.searchsorted(t_sorted, pred - tol, side="left")
+        hi = np.searchsorted(t_sorted, pred + tol, side="right")
+        return by_time[lo:hi]
+
+    # 4. sequential matching with a running line fit (v = t_ap - t_src = c0 + b u, u = x - x0)
+    x0 = float(x[0])
+    c0, b = a + period * (s0 - s_mid) - x0, 0.0
+    n = su = sv = suu = suv = 0.0
+    src1: list[int] = []
+    ap1: list[int] = []
+    for xk in x:
+        u = float(xk) - x0
+        c = candidates(float(xk) + c0 + b * u)
+        if len(c) != 1:
+            continue
+        y = int(t[c[0]])
+        src1.append(int(xk))
+        ap1.append(y)
+        v = y - float(xk)
+        n, su, sv, suu, suv = n + 1, su + u, sv + v, suu + u * u, suv + u * v
+        den = n * suu - su * su
+        if with_drift and n >= 3 and src1[-1] - src1[0] > 10 * period and den > 0:
+            b = (n * suv - su * sv) / den
+            c0 = (sv - b * su) / n
+        else:
+            b, c0 = 0.0, sv / n
+    if len(src1) < min_pairs:
+        return result(None, f"{len(src1)} of the {len(x)} frames have a trigger within "
+                      f"{tol / 1e6:.1f} ms of their expected time (first frame = trigger seq "
+                      f"{s0}, period {period / 1e6:.1f} ms); at least {min_pairs} needed", period)
+    clock1, _ = ClockMap.fit_with_mask(src1, ap1, with_drift, outlier_sigma)
+    # 5. every frame again with the fitted clock; one trigger per frame, one frame per trigger
+    claims: dict[int, list[tuple[float, int]]] = {}
+    amb_triggers: set[int] = set()
+    ambiguous = without = outside = 0
+    t_lo, t_hi = t_sorted[0] - tol, t_sorted[-1] + tol
+    for k, xk in enumerate(x):
+        pred = clock1.offset_ns + (1.0 + clock1.drift) * float(xk)
+        c = candidates(pred)
+        if len(c) == 0:
+            if t_lo <= pred <= t_hi:
+                without += 1
+            else:
+                outside += 1
+        elif len(c) > 1:
+            ambiguous += 1
+            amb_triggers.update(int(j) for j in c)
+        else:
+            claims.setdefault(int(c[0]), []).append((abs(float(t[c[0]]) - pred), k))
+    pairs: list[tuple[int, int, int, int]] = []
+    for j, cl in claims.items():
+        cl.sort()
+        k = cl[0][1]
+        pairs.append((k, int(seq[j]), int(x[k]), int(t[j])))
+        if len(cl) > 1:
+            ambiguous += len(cl) - 1
+            amb_triggers.add(j)
+    pairs.sort()
+    counts.update(ambiguous=ambiguous, frames_without_trigger=without, frames_outside=outside)
+    if len(pairs) < min_pairs:
+        return result(None, f"{len(pairs)} frame / trigger pairs after the fit; at least "
+                      f"{min_pairs} needed", period)
+    clock, keep = ClockMap.fit_with_mask([p[2] for p in pairs], [p[3] for p in pairs],
+                                         with_drift, outlier_sigma)
+    good = [p for p, ok in zip(pairs, keep) if ok]
+    counts["outliers"] = len(pairs) - len(good)
+    overlap = len(x) - outside
+    if len(good) < max(min_pairs, 0.5 * overlap):
+        return result(None, f"only {len(good)} of the {overlap} frames within the triggers' span "
+                      f"pair with a trigger within {tol / 1e6:.1f} ms of their expected time; at "
+                      "least half must", period)
+    if abs(clock.drift) > MAX_CLOCK_DRIFT or clock.residual_rms_ns > tol / 3:
+        return result(None, f"the pairs do not lie on one clock line (rate {clock.drift * 1e6:.0f} "
+                      f"ppm, scatter {clock.residual_rms_ns / 1e6:.1f} ms for a {tol / 1e6:.1f} ms "
+                      "tolerance): the triggers are not these frames' exposures", period)
+    paired_seq = {p[1] for p in pairs}
+    paired_j = {j for j in claims}
+    span_lo = clock.to_autopilot_ns(int(x[0])) - tol
+    span_hi = clock.to_autopilot_ns(int(x[-1])) + tol
+    t_without = t_outside = 0
+    for j in range(len(seq)):
+        if j in paired_j or j in amb_triggers:
+            continue
+        if int(seq[j]) in paired_seq:
+            counts["duplicate_triggers"] += 1  # the same seq again, at another time
+        elif span_lo <= float(t[j]) <= span_hi:
+            t_without += 1
+        else:
+            t_outside += 1
+    counts.update(triggers_without_frame=t_without, triggers_outside=t_outside)
+    return result(clock, "", period, good)

@@ -100,6 +100,12 @@ class WorkerOptions:
         max_frames: stop after this many captured frames (default None: the whole source).
         first_frame_id: ``frame_id`` of the source's first frame (default 0); frame k of the
             source is ``first_frame_id + k``.
+        fix_latency_ms: None (default): each record arrives when it did on the host (measured,
+            as above). A number: a modelled constant delay instead, for an offline run of a
+            recorded video (``runwaynav analyze --video``), where the host's reading and
+            hand-off waits are not the camera's: each exposure is announced at its capture
+            (``arrival_t_ns = t_ns``) and each fix arrives this long after it; the records are
+            then the same on every run. The statistics' latencies stay measured.
     """
 
     camera_name: str = "cam0"
@@ -113,6 +119,7 @@ class WorkerOptions:
     latency_window: int = 10_000
     max_frames: int | None = None
     first_frame_id: int = 0
+    fix_latency_ms: float | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.camera_name, str) or not self.camera_name:
@@ -134,6 +141,10 @@ class WorkerOptions:
         if not 0 <= self.first_frame_id < 2**31:
             raise ConfigError(where, "first_frame_id",
                               f"must be within [0, 2^31), got {self.first_frame_id}")
+        if self.fix_latency_ms is not None and not (np.isfinite(self.fix_latency_ms)
+                                                    and 0 <= self.fix_latency_ms <= 60_000):
+            raise ConfigError(where, "fix_latency_ms",
+                              f"must be within [0, 60000] ms, got {self.fix_latency_ms}")
 
 
 @dataclass(frozen=True)
@@ -288,10 +299,14 @@ class CameraWorker:
         options: :class:`WorkerOptions`.
         on_record: called with each record as soon as it exists, from the worker's threads,
             instead of queueing it for :meth:`get`.
+        on_detection: called from the detector's thread with ``(frame, detection, t_ns)`` for
+            every processed frame (``t_ns``: its capture time on the consumer's clock), before
+            its fix is emitted — e.g. to draw overlays of a few frames. It must be quick.
     """
 
     def __init__(self, source: FrameSource, detector: Any, options: WorkerOptions = WorkerOptions(),
-                 on_record: Callable[[Record], None] | None = None) -> None:
+                 on_record: Callable[[Record], None] | None = None,
+                 on_detection: Callable[[VideoFrame, Any, int], None] | None = None) -> None:
         if not isinstance(source, FrameSource):
             raise TypeError(f"source must be a datasets.video.FrameSource, got {type(source)}")
         if not callable(getattr(detector, "detect", None)):
@@ -300,6 +315,7 @@ class CameraWorker:
         self.options = options
         self._detector = detector
         self._on_record = on_record
+        self._on_detection = on_detection
         self._lock = threading.Lock()
         self._slot_cv = threading.Condition(self._lock)
         self._out_cv = threading.Condition(threading.Lock())
@@ -466,7 +482,8 @@ class CameraWorker:
                 self._slot_cv.notify_all()
 
     def _announce(self, frame: VideoFrame, t_ns: int, capture_mono_ns: int) -> None:
-        delay = self._on_timeline(time.monotonic_ns() - capture_mono_ns)
+        delay = (0 if self.options.fix_latency_ms is not None
+                 else self._on_timeline(time.monotonic_ns() - capture_mono_ns))
         self._emit(CameraExposure(t_ns, t_ns + max(delay, 0), self.options.camera_name,
                                   self.options.first_frame_id + frame.index,
                                   self.options.exposure_s))
@@ -499,11 +516,18 @@ class CameraWorker:
                           else time.thread_time_ns() - cpu0)
                 fix: VisionFix | None = None
                 reason = det.reason
+                if self._on_detection is not None:
+                    try:
+                        self._on_detection(slot.frame, det, slot.t_ns)
+                    except Exception:  # the observer's bug must not stop the camera
+                        log.exception("on_detection failed on frame %d", slot.frame.index)
                 if det.detected:
+                    latency_ms = self.options.fix_latency_ms
+                    delay = (self._on_timeline(done - slot.capture_mono_ns) if latency_ms is None
+                             else int(round(latency_ms * 1e6)))
                     try:
                         fix = detection_to_vision_fix(
-                            det, slot.t_ns,
-                            slot.t_ns + self._on_timeline(done - slot.capture_mono_ns),
+                            det, slot.t_ns, slot.t_ns + delay,
                             self.options.camera_name,
                             self.options.first_frame_id + slot.frame.index)
                     except ValueError as exc:  # a detection the record refuses: counted

@@ -3,8 +3,9 @@
 Sections (ids in brackets, ``docs/analyze.md`` explains each): summary [summary], agreement
 with the autopilot [agreement], streams and warnings [streams], trajectory [trajectory],
 differences over time [differences], sensors: innovations, test ratios and rejections
-[sensors], integrity [integrity], faults [faults] (with ``--faults``), filter events [events],
-log defaults [metadata].
+[sensors], camera video [video] (with ``--video``: clock [video-clock], vision errors per
+distance bin [vision-table], detection overlays [overlays]), integrity [integrity], faults
+[faults] (with ``--faults``), filter events [events], log defaults [metadata].
 
 Every number printed comes from the analysis summary (``summary.json``) and is formatted with
 :func:`fmt` (two decimals), so the page and the JSON agree digit for digit.
@@ -242,6 +243,85 @@ def _sensors(an) -> str:
     return "".join(out)
 
 
+_VISION_ROWS = (("altitude_m", "altitude [m]"), ("lateral_m", "lateral [m]"),
+                ("longitudinal_m", "longitudinal [m]"), ("yaw_deg", "yaw [deg]"),
+                ("pitch_deg", "pitch [deg]"), ("roll_deg", "roll [deg]"))
+
+
+def _video(an) -> str:
+    v = an.summary.get("video")
+    if not v:
+        return ""
+    c = v["clock"]
+    out = ['<h2 id="video">Camera video</h2>',
+           f"<p>{_e(v['source'])}: camera {_e(v['camera'])}, marker {_e(v['marker'])}. Each frame "
+           "is put on the log's clock, run through the marker detector, and each detection fused "
+           f"as a vision fix at its capture time, arriving {fmt(v['fix_latency_ms'])} ms later "
+           "(modelled; the detector's measured time is below).</p>"]
+    nd = ", ".join(f"{r} {n}" for r, n in sorted(v["not_detected"].items())) or "none"
+    out.append(_table(("item", "value"), [
+        ("frames", v["frames"]), ("processed", v["processed"]), ("detected", v["detected"]),
+        ("fused (ours)", v.get("fused", 0)), ("not detected, by reason", nd),
+        ("detector time p50 / p99, ms", f"{fmt(v['detect_ms']['p50'])} / {fmt(v['detect_ms']['p99'])}"),
+        ("frames on the log's clock, s", " to ".join(fmt(x) for x in v["frames_span_s"]))], left=2))
+    out.append('<h3 id="video-clock">Frame clock</h3>')
+    rows = [("clock", c["mode"]), ("how", c["note"]),
+            ("offset (log time - frame time at frame time 0), ms", c["offset_ms"]),
+            ("offset uncertainty (1 sigma), ms", c["offset_sigma_ms"]),
+            ("drift, ppm", c["drift_ppm"]), ("residual RMS, ms", c["residual_rms_ms"]),
+            ("camera triggers in the log", c["triggers_in_log"]),
+            ("trigger pairs used", c["pairs_used"]), ("trigger pairs rejected", c["pairs_rejected"])]
+    pr = c.get("pairing")
+    if pr:
+        if c["mode"] != "camera_trigger":
+            rows.append(("trigger estimate of the offset, ms", pr["offset_ms"]))
+            rows.append(("trigger estimate uncertainty, ms", pr["offset_sigma_ms"]))
+            rows.append(("trigger pairing", pr["reason"] or "matched"))
+        rows += [("rejected: ambiguous (two triggers, or one for two frames)", pr["ambiguous"]),
+                 ("rejected: outliers of the fit", pr["outliers"]),
+                 ("duplicated triggers dropped", pr["duplicate_triggers"]),
+                 ("frames without a trigger (triggers lost)", pr["frames_without_trigger"]),
+                 ("triggers without a frame (frames dropped)", pr["triggers_without_frame"]),
+                 ("frames outside the triggers' span", pr["frames_outside_triggers"]),
+                 ("triggers outside the video's span", pr["triggers_outside_video"]),
+                 ("trigger period, ms", pr["period_ms"]), ("pairing tolerance, ms", pr["tolerance_ms"])]
+    out.append(_table(("item", "value"), rows, left=1))
+    ve = v.get("vision_errors")
+    out.append('<h3 id="vision-table">Vision errors against the fused solution</h3>')
+    if ve:
+        bins = ve["bins"]
+        head = ["distance from threshold"] + [f"{int(b['bin_m'][0])}-{int(b['bin_m'][1])} m"
+                                              for b in bins]
+        rows = []
+        for name, label in _VISION_ROWS:
+            rows.append([f"{label} bias"] + [b[name]["bias"] for b in bins])
+            rows.append([f"{label} std"] + [b[name]["std"] for b in bins])
+        rows.append(["detection rate"] + [b["detection_rate"] for b in bins])
+        rows.append(["frames"] + [b["frames"] for b in bins])
+        rows.append(["fixes fused"] + [b["fused"] for b in bins])
+        out.append(f"<p>Each fix (camera pose from the detector) minus the fused solution "
+                   f"({_e(ve['reference'])}, camera pose through its mount) at the frame's capture "
+                   "time, binned by the fused camera distance before the threshold; altitude "
+                   "-Y<sub>R</sub>, lateral X<sub>R</sub>, longitudinal Z<sub>R</sub>, std with "
+                   f"ddof 1. The fused solution includes these fixes. {ve['fixes_compared']} fixes "
+                   f"compared; {ve['frames_without_fused_solution']} frames outside the fused "
+                   "solution.</p>")
+        out.append(_table(head, rows))
+    else:
+        out.append("<p>No fused solution (no filter run).</p>")
+    if an.overlays:
+        out.append('<h3 id="overlays">Detection overlays</h3><p>Detected bars (green), the near '
+                   "edge between the runway corners (yellow), the key features (red); a frame "
+                   "without a detection shows its reason.</p>")
+        for o in an.overlays:
+            what = (f"detected at {fmt(o['distance_m'])} m" if o["detected"]
+                    else f"not detected: {o['reason']}")
+            out.append(f'<figure><img alt="frame {o["frame"]}" src="data:image/jpeg;base64,'
+                       f'{o["jpeg_base64"]}"><figcaption>frame {o["frame"]}, t = {fmt(o["t_s"])} s, '
+                       f"{_e(what)}</figcaption></figure>")
+    return "".join(out)
+
+
 def _integrity(an) -> str:
     out = ['<h2 id="integrity">Integrity</h2>']
     s = an.summary.get("integrity")
@@ -333,7 +413,7 @@ def render(an) -> str:
              f"{_e(Path(s['log']).name)}</title><style>{_CSS}</style></head><body>",
              f"<h1>runwaynav analyze: {_e(Path(s['log']).name)}</h1>",
              _summary(s), _agreement(s), _streams(s), _trajectory(an), _differences(an),
-             _sensors(an), _integrity(an), _faults(an), _events(s), _metadata(s),
+             _sensors(an), _video(an), _integrity(an), _faults(an), _events(s), _metadata(s),
              "</body></html>"]
     return "\n".join(parts)
 

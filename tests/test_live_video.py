@@ -257,3 +257,24 @@ def test_bad_camera_options_are_one_line_errors(tmp_path, capsys):
         assert main(base + extra) == 2
         err = capsys.readouterr().err.strip()
         assert words in err and len(err.splitlines()) == 1, err
+
+
+def test_trigger_clock_survives_a_dropped_frame_and_a_lost_trigger():
+    """The live trigger clock pairs by time (datasets.video.pair_triggers): the camera's frame 4
+    and the telemetry's trigger of frame 12 are lost, and no later pair shifts."""
+    from runwaynav.commands.live import LiveCamera
+
+    cam = LiveCamera.__new__(LiveCamera)  # the clock part only: no source, no worker
+    cam._triggers, cam._first_seq, cam.triggers, cam._new_pairs = [], None, 0, False
+    cam._frames, cam.clock, cam.pairing = {}, None, None
+    for k in range(30):
+        if k != 12:
+            t = 5_000_000_000 + k * 100_000_000
+            assert cam.on_link_record(CameraExposure(t, t, "cam0", 100 + k, 0.0), 0)
+    # the worker's frame index i is the i-th frame the source delivered (frame 4 never came)
+    cam._frames = {i: t for i, t in enumerate(k * 100_000_000 for k in range(30) if k != 4)}
+    cam._fit_triggers()
+    assert cam.clock.offset_ns == pytest.approx(5e9, abs=1.0)
+    p = cam.pairing
+    assert p.pairs_used == 28 and p.frames_without_trigger == 1 and p.triggers_without_frame == 1
+    assert cam.triggers == 29 and cam._first_seq == 100

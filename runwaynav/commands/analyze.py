@@ -3,6 +3,8 @@
     runwaynav analyze LOG [--out DIR] [--faults SCENARIO] [--config fusion.toml]
                           [--runway NAME|FILE] [--gnss-latency-ms MS] [--no-ekf]
                           [--integrity] [--integrity-config integrity.toml]
+                          [--video FILE [--camera NAME|FILE] [--marker NAME|FILE]
+                           [--video-offset-ms MS] [--video-first-seq N] [--vision-latency-ms MS]]
 
 Runs the navigation filter (and the EKF baseline) over the log as ``runwaynav replay`` does
 (the same log defaults: IMU noise, GNSS latency, barometric reference, stand-in site runway) and
@@ -29,6 +31,12 @@ sensor's full scale (a tumble: neither estimate is meaningful after it), whichev
 scenario; windows in seconds since the log's start, distances along the runway frame) are
 injected into the recorded data (``faults.apply_faults``); the report compares the faulted run
 with the unfaulted one (position differences, fused/rejected counts, integrity exclusions).
+
+**A recorded video** (``--video``, :mod:`runwaynav.video_analysis`): its frames are put on the
+log's clock (the log's camera triggers, else ``--video-offset-ms``), run through the marker
+detector, and the fixes fused at their capture times with the log's other sensors; the report
+adds the clock offset, the pairing counts, the vision errors against the fused solution per
+distance bin and detection overlays.
 
 **Sparse or missing streams.** An IMU slower than ``MIN_IMU_RATE_HZ`` (or none) cannot
 propagate a state: no filter runs, the report says so and falls back to what the log still
@@ -70,6 +78,8 @@ def register(sub) -> None:
     a.add_argument("--no-ekf", action="store_true", help="do not run the EKF baseline")
     add_log_arguments(a)
     add_integrity_arguments(a)
+    from runwaynav.video_analysis import add_video_arguments
+    add_video_arguments(a)
     a.set_defaults(func=run)
 
 
@@ -298,6 +308,7 @@ class Analysis:
     integrity: list[Any] = field(default_factory=list)
     integrity_events: list[Any] = field(default_factory=list)
     fault_diff: Differences | None = None
+    overlays: list[dict[str, Any]] = field(default_factory=list)
 
 
 def _load_faults(name_or_path: str):
@@ -321,7 +332,9 @@ def run(args: argparse.Namespace) -> int:
     from runwaynav import report
     from runwaynav.commands import replay
     from runwaynav.rig import rig_for_log
+    from runwaynav import video_analysis
 
+    video_analysis.check_video_arguments(args)
     out_dir = Path(args.out)
     options = load_fusion_options(args.config) if args.config else FusionOptions()
     faults = _load_faults(args.faults) if args.faults else []
@@ -336,14 +349,22 @@ def run(args: argparse.Namespace) -> int:
     options, notes = replay.options_for_log(options, metadata, profile=not args.config)
     warnings = list(log.warnings)
     try:
-        rig = rig_for_log(metadata, records, runway=args.runway)
+        rig = rig_for_log(metadata, records, runway=args.runway,
+                          cameras=video_analysis.camera_for_video(args, metadata))
     except ConfigError as exc:
-        if args.runway is not None:
+        if args.runway is not None or args.video is not None:
             raise
         # nothing anchors a local frame (no runway, no 3-D fix): report the streams only
         warnings.append(f"{exc.reason}: no positions to analyse")
         return _streams_only(args, log, warnings, notes, out_dir)
     frame = rig.runway.frame
+    video = None
+    if args.video is not None:
+        video = video_analysis.run_video(args, records, rig, warnings)
+        if video.camera_name not in rig.cameras:  # the filter needs the video's camera model
+            rig = type(rig)(rig.runway, {**rig.cameras, video.camera_name: video.camera}, rig.note,
+                            rig.site)
+        records = video_analysis.merge(records, video, notes)
 
     rate = imu_rate_hz(records)
     can_propagate = rate >= MIN_IMU_RATE_HZ
@@ -381,6 +402,9 @@ def run(args: argparse.Namespace) -> int:
                     "reference": ref.name if ref is not None else None,
                     "first_imu_saturation_s": t_sat, "read_cpu_s": read_cpu_s})
     analysis = Analysis(summary, tracks=dict(ap_tracks))
+    if video is not None:
+        summary["video"] = video.summary
+        analysis.overlays = video.overlays
     if len(gnss):
         analysis.tracks["GNSS"] = gnss
 
@@ -408,6 +432,11 @@ def run(args: argparse.Namespace) -> int:
             analysis.tracks[label] = tr
             summary["measurements"][label] = replay.measurement_counts(r.outputs)
         analysis.aids = aid_series(ours.outputs)
+        if video is not None:
+            summary["video"]["vision_errors"] = video_analysis.vision_table(
+                ours.outputs, video, rig.runway)
+            summary["video"]["fused"] = summary["measurements"]["ours (graph)"].get(
+                "vision", {"fused": 0})["fused"]
         _integrity_parts(analysis, ours.outputs)
         t_init = analysis.tracks["ours (graph)"].t_s[0] if len(analysis.tracks["ours (graph)"]) else t_end
         window = (float(t_init), float(min(t_end, t_sat) if t_sat is not None else t_end))
@@ -546,5 +575,16 @@ def _print(summary: Mapping[str, Any], out_dir: Path) -> None:
     for est, f in summary["realtime_factor"].items():
         if f:
             print(f"  {est}: {f:.1f}x real time (process CPU)")
+    v = summary.get("video")
+    if v:
+        c = v["clock"]
+        p = c.get("pairing") or {}
+        pairs = (f"{c['pairs_used']} trigger pairs used, {c['pairs_rejected']} rejected"
+                 if c["mode"] == "camera_trigger" else
+                 f"the triggers say {p['offset_ms']:.3f} ms ({p['pairs_used']} pairs)"
+                 if p.get("offset_ms") is not None else "no trigger estimate")
+        print(f"  video {v['source']}: {v['frames']} frames, {v['detected']} detected, "
+              f"{v.get('fused', 0)} fused; clock ({c['mode']}) offset {c['offset_ms']:.3f} ms "
+              f"+- {c['offset_sigma_ms']:.3f} ms; {pairs}")
     print(f"  -> {out_dir / 'report.html'}, {out_dir / 'summary.json'}"
           + (f", {summary['result_mcap']}" if "result_mcap" in summary else ""))

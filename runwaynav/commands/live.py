@@ -186,10 +186,13 @@ class LiveCamera:
 
     * ``fixed``: ``--video-offset-ms``;
     * ``camera_trigger``: the telemetry's CAMERA_TRIGGERs (``CameraExposure`` records of the link,
-      not fused themselves): frame k of the video is the trigger of sequence ``s0 + k``, ``s0`` the
-      first trigger's; ``ClockMap.fit`` (offset only) after :data:`MIN_TRIGGER_PAIRS` pairs,
-      refitted with each pair up to :data:`MAX_TRIGGER_PAIRS` (``--video-clock trigger`` waits
-      for them however long it takes; ``auto`` takes them when the first comes in time);
+      not fused themselves), paired with the frames by :func:`datasets.video.pair_triggers`
+      (the first frame is the first trigger received, ``s0``; then each frame the trigger
+      nearest its mapped time, so dropped frames, lost or duplicated triggers do not shift the
+      pairs; offset only) once :data:`MIN_TRIGGER_PAIRS` pairs exist, refitted with each new
+      frame or trigger while the first :data:`MAX_TRIGGER_PAIRS` frames come in
+      (``--video-clock trigger`` waits for them however long it takes; ``auto`` takes them
+      when the first comes in time);
     * ``host``: ``--video-clock host``, or (``auto``) no trigger within :data:`TRIGGER_WAIT_NS`
       of autopilot time after the first IMU sample: the host clock at that sample,
       ``t_ap = t_ap1 + (host - host_recv1)``; the link's latency of that sample is in the
@@ -234,9 +237,10 @@ class LiveCamera:
         self._imu1: tuple[int, int] | None = None  # (autopilot t_ns, host receive ns)
         self._host_d: list[float] = []  # t_ap - host receive, first IMU samples
         self._latest_ap_ns: int | None = None
-        self._triggers: dict[int, int] = {}  # seq -> autopilot t_ns (bounded)
+        self._triggers: list[tuple[int, int]] = []  # (seq, autopilot t_ns), bounded
         self._first_seq: int | None = None
         self.triggers = 0
+        self.pairing: Any = None  # the datasets.video.TriggerPairing of the clock in use
         self._frames: dict[int, int] = {}  # frame index -> source t_ns, for the trigger fit
         self._new_pairs = False  # a trigger or a frame since the last fit
         self._capture0_mono_ns: int | None = None
@@ -259,9 +263,9 @@ class LiveCamera:
             seq = int(rec.frame_id)
             if self._first_seq is None:
                 self._first_seq = seq
-            self._triggers[seq] = int(rec.t_ns)
-            self._new_pairs = True
-            _trim_fifo(self._triggers, 4 * MAX_TRIGGER_PAIRS)
+            if len(self._triggers) < 4 * MAX_TRIGGER_PAIRS:  # enough for the frames fitted
+                self._triggers.append((seq, int(rec.t_ns)))
+                self._new_pairs = True
             return True
         if isinstance(rec, ImuSample):
             t = int(rec.t_ns)
@@ -294,19 +298,16 @@ class LiveCamera:
             print(f"live: camera {self.camera.name} started ({self.mode} clock)", file=sys.stderr)
 
     def _fit_triggers(self) -> None:
-        from datasets.video import ClockMap
+        from datasets.video import pair_triggers
 
-        if self._first_seq is None:
+        if self._first_seq is None or not self._frames:
             return
-        src, ap = [], []
-        for k, t_src in self._frames.items():
-            t_ap = self._triggers.get(self._first_seq + k)
-            if t_ap is not None:
-                src.append(t_src)
-                ap.append(t_ap)
-        better = self.clock is None or self.clock.pairs_used < len(src)
-        if len(src) >= MIN_TRIGGER_PAIRS and better:
-            self.clock = ClockMap.fit(src, ap, with_drift=False)
+        frames = [self._frames[k] for k in sorted(self._frames)]
+        p = pair_triggers(frames, [s for s, _ in self._triggers], [t for _, t in self._triggers],
+                          first_seq=self._first_seq, with_drift=False, min_pairs=MIN_TRIGGER_PAIRS)
+        if p.clock is not None and (self.clock is None or self.clock.pairs_used < p.pairs_used):
+            self.clock = p.clock
+            self.pairing = p
 
     # --- worker side ------------------------------------------------------------------------
     def take(self) -> list[tuple[int, Any]]:
@@ -407,8 +408,10 @@ class LiveCamera:
                 clock["note"] = "--video-offset-ms (declared exact)"
             else:
                 clock["note"] = (f"fit through {c.pairs_used} frame / CAMERA_TRIGGER pairs "
-                                 f"(frame k = trigger seq {self._first_seq} + k); sigma = residual "
-                                 "RMS / sqrt(n)")
+                                 f"(first frame = trigger seq {self._first_seq}, then the trigger "
+                                 "nearest each frame's mapped time); sigma = residual RMS / sqrt(n)")
+                if self.pairing is not None:
+                    clock["pairing"] = self.pairing.summary()
         return {
             "source": self.spec, "camera": self.camera.name,
             "mount": {"from": "the camera file's [extrinsics]",
