@@ -4,13 +4,17 @@ The ArduCopter log ``dronekit_la_testdata_log171.bin`` (242.6 s of IMU at 49 Hz,
 baro 9.8 Hz; ``/work/shared/data/flightlogs``, see its ``SOURCES.md``) is read and replayed
 as ``runwaynav replay`` does (log defaults, GNSS latency, site runway), in this process:
 
-* read: CPU time of ``open_log(...).read_all()`` (pymavlink parsing and decoding);
+* read, in the same process, the least CPU time of 3 runs each: the parse alone (our
+  ``datasets.logs.dataflash`` scan + decode of the message types used, against pymavlink's
+  ``DFReader_binary`` index pass and ``recv_msg`` loop), and the whole read (``open_log(...)
+  .read_all()``, against :func:`dfreader_read`: the ``DFReader`` messages fed to the same
+  decoder, the reader's path before ``datasets.logs.dataflash``), with their ratios;
 * the factor-graph filter and the EKF baseline: log duration / process CPU time of the pushes
   (the real-time factor; CPU time because the machine is shared), and the fused counts;
 * a baseline in the same process: GTSAM preintegration of the same IMU samples alone, so the
   ratio filter / preintegration can be compared across machines.
 
-The issue's target is a replay at >= 100x real time.
+The issue's target is a replay at >= 100x real time, the read included.
 """
 from __future__ import annotations
 
@@ -29,6 +33,61 @@ def _log_path() -> Path:
     return Path(os.environ.get("RUNWAYNAV_LOG171", LOG171))
 
 
+def dfreader_read(path: Path):
+    """(records, report, metadata, bytes left unread) of ``path`` read by pymavlink's
+    ``DFReader_binary`` into :class:`~datasets.logs.mavlink_log.DataflashDecoder`: the reference
+    the DataFlash parser is compared with (speed here, values in ``tests/test_mavlink_logs.py``).
+    For undamaged logs only (it has none of the reader's damage handling)."""
+    from pymavlink import DFReader
+
+    from datasets.logs.mavlink_log import DataflashDecoder
+
+    dec = DataflashDecoder()
+    reader = DFReader.DFReader_binary(str(path), zero_time_base=True)
+    out = []
+    try:
+        while (msg := reader.recv_msg()) is not None:
+            out.extend(dec.feed(msg))
+        left = reader.data_len - reader.offset
+    finally:
+        reader.close()
+    out.extend(dec.finish())
+    meta = dec.metadata(out)
+    out.sort(key=lambda r: (getattr(r, "arrival_t_ns", r.t_ns), r.t_ns))
+    return out, dec.report, meta, left
+
+
+def _cpu(fn, repeat: int = 3) -> float:
+    """Least process CPU time of ``repeat`` calls of ``fn``, s."""
+    best = float("inf")
+    for _ in range(repeat):
+        c0 = time.process_time()
+        fn()
+        best = min(best, time.process_time() - c0)
+    return max(best, 1e-9)
+
+
+def _parse_ours(path: Path) -> int:
+    from datasets.logs import dataflash
+    from datasets.logs.mavlink_log import DataflashDecoder
+
+    raw = path.read_bytes()
+    sc = dataflash.scan(raw)
+    types = DataflashDecoder().message_types
+    return sum(1 for _ in dataflash.messages(raw, sc, types, DataflashDecoder.batch_columns))
+
+
+def _parse_dfreader(path: Path) -> int:
+    from pymavlink import DFReader
+
+    reader = DFReader.DFReader_binary(str(path), zero_time_base=True)
+    n = 0
+    while reader.recv_msg() is not None:
+        n += 1
+    reader.close()
+    return n
+
+
 def main() -> None:
     from datasets.records import ImuSample
     from fusion.options import FusionOptions
@@ -39,9 +98,13 @@ def main() -> None:
     if not path.is_file():
         print(f"replay_log: {path} not found (set RUNWAYNAV_LOG171); skipped")
         return
-    c0 = time.process_time()
+    print(f"replay_log: load average {open('/proc/loadavg').read().split()[0]} "
+          f"({os.cpu_count()} cores)")
     log = replay.load_log(path)
-    read_cpu = time.process_time() - c0
+    read_cpu = _cpu(lambda: replay.load_log(path))
+    ref_cpu = _cpu(lambda: dfreader_read(path))
+    parse_cpu = _cpu(lambda: _parse_ours(path))
+    ref_parse_cpu = _cpu(lambda: _parse_dfreader(path))
     options, _ = replay.options_for_log(FusionOptions(), log.metadata, profile=True)
     rig = rig_for_log(log.metadata, log.records)
     inputs = replay.filter_inputs(log.records)
@@ -57,7 +120,11 @@ def main() -> None:
 
     print(f"replay_log: {path.name}, {duration:.1f} s of IMU ({len(imu)} samples), "
           f"{len(inputs)} records")
-    print(f"  read (open_log + decode)   {read_cpu:6.2f} s CPU  ({duration / read_cpu:6.1f}x real time)")
+    for what, ours, theirs in (("parse only", parse_cpu, ref_parse_cpu),
+                               ("read (open_log + decode)", read_cpu, ref_cpu)):
+        print(f"  {what:<25} datasets.logs.dataflash {ours:6.3f} s CPU ({duration / ours:7.1f}x "
+              f"real time); pymavlink DFReader {theirs:6.3f} s ({duration / theirs:6.1f}x): "
+              f"{theirs / ours:5.1f}x faster")
     print(f"  preintegration baseline    {base_cpu:6.3f} s CPU")
     for est in ("graph", "ekf"):
         filt = replay.make_filter(est, options, rig.runway, log.metadata, rig.cameras)

@@ -14,6 +14,11 @@ recording give the same records. The link is built to survive a real radio link:
   out; and the connection is MAVLink 2 from the start, because pymavlink's switch from 1 to 2
   on the first MAVLink 2 packet builds a new parser without the signing set-up;
 - malformed packets (CRC errors, truncated frames, unknown ids) are counted and skipped;
+- over UDP each datagram is parsed whole (:meth:`MavlinkLink.receive_datagram`): what follows
+  its last whole packet (garbage with a false frame start, a frame cut short) is dropped and
+  counted in bytes, never joined to the next datagram, whose first packet it would swallow
+  (packets never span datagrams; over serial and TCP they do span reads, so there the parser
+  keeps its buffer);
 - decoded records wait in a bounded queue: when the consumer falls behind the oldest are dropped
   and counted, so a flood cannot grow memory;
 - every accepted packet is written to a ``.tlog`` recording (receive stamp + bytes) when asked,
@@ -54,6 +59,23 @@ MAV_TYPE_GCS = 6
 UDP_RECEIVE_BUFFER = 4 * 1024 * 1024
 #: the decoder's report keeps this many of the latest clock events on a live link (bounded)
 _KEEP_TIME_EVENTS = 500
+
+
+#: rejection kind (counted in bytes) of what a datagram held after its last whole packet
+DATAGRAM_TAIL = "bytes after the last whole packet of a datagram (dropped)"
+
+
+def _is_datagram(conn: Any) -> bool:
+    """True for a UDP connection: each datagram holds whole packets."""
+    port = getattr(conn, "port", None)
+    return isinstance(port, socket.socket) and port.type == socket.SOCK_DGRAM
+
+
+def _initial_expected_length(mav: Any) -> int:
+    """What a fresh pymavlink parser expects first: a MAVLink 1 header and its checksum."""
+    import sys
+
+    return getattr(sys.modules.get(type(mav).__module__), "HEADER_LEN_V1", 6) + 2
 
 
 def _checked_signature(mav: Any, key: bytes) -> Callable[[Any, int, int], bool]:
@@ -230,6 +252,22 @@ class MavlinkLink:
         conn = mavutil.mavlink_connection(
             self.options.connection, baud=self.options.baud, robust_parsing=True,
             source_system=255, source_component=190, autoreconnect=True)
+        return self._configured(conn)
+
+    @classmethod
+    def offline(cls, options: LinkOptions) -> "MavlinkLink":
+        """A link with a parser but no connection and no receiver thread: feed it datagrams
+        with :meth:`receive_datagram` (tests and the ``link`` fuzz target)."""
+        from pymavlink import mavutil
+
+        link = cls(options)
+        conn = mavutil.mavfile(None, options.connection, source_system=255, source_component=190)
+        conn.robust_parsing = conn.mav.robust_parsing = True
+        link._conn = link._configured(conn)
+        return link
+
+    def _configured(self, conn: Any) -> Any:
+        """Signing check and UDP receive buffer of a new connection."""
         if self.options.signing_key is not None:
             # MAVLink 2 from the start: pymavlink switches a MAVLink 1 connection to 2 on the
             # first MAVLink 2 byte by building a new parser, which silently drops the signing
@@ -344,6 +382,10 @@ class MavlinkLink:
     def _run(self) -> None:
         while not self._stop.is_set():
             conn = self._conn
+            if _is_datagram(conn):
+                if not self._run_datagram(conn):
+                    return
+                continue
             try:
                 msg = conn.recv_match(blocking=True, timeout=self.options.poll_s)
             except Exception as exc:  # the connection failed: reopen it until it works
@@ -360,6 +402,62 @@ class MavlinkLink:
                 with self._ready:
                     self._ready.notify_all()
                 return
+
+    def _run_datagram(self, conn: Any) -> bool:
+        """One turn of the receiver on a datagram transport (UDP): one datagram, whole.
+        False if handling failed (the reason is kept for the consumer)."""
+        try:
+            data = conn.recv()
+            if not data:
+                conn.select(self.options.poll_s)
+                data = conn.recv()
+        except Exception as exc:  # the connection failed: reopen it until it works
+            self._reconnect(exc)
+            return True
+        now = time.monotonic_ns()
+        if not data:
+            self._check_silence(now)
+            return True
+        try:
+            self.receive_datagram(bytes(data), now)
+        except Exception as exc:  # keep the reason for the consumer; never die silently
+            self._error = exc
+            with self._ready:
+                self._ready.notify_all()
+            return False
+        return True
+
+    def receive_datagram(self, data: bytes, now: int = 0) -> int:
+        """Parse and handle every packet of one datagram; returns how many were parsed.
+
+        Over UDP a packet never spans datagrams, so whatever the parser holds after the last
+        whole packet (a false frame start in garbage, a frame cut short) is dropped here and
+        counted (``DATAGRAM_TAIL``, in bytes), instead of being joined to the next datagram's
+        bytes, which would swallow that datagram's first packet. The receiver thread calls this
+        for each datagram; it needs only ``self._conn``'s parser, no socket (the fuzz target
+        ``link`` feeds it directly). Stream transports (serial, TCP) keep the parser's buffer:
+        there frames do span reads.
+        """
+        conn = self._conn
+        if conn.first_byte:
+            conn.auto_mavlink_version(data)  # may switch to a MAVLink 2 parser
+        mav = conn.mav
+        msgs = []
+        msg = mav.parse_char(data)
+        while msg is not None:
+            conn.post_message(msg)
+            msgs.append(msg)
+            msg = mav.parse_char(b"")
+        left = mav.buf_len()
+        if left:
+            mav.buf = bytearray()
+            mav.buf_index = 0
+            mav.expected_length = _initial_expected_length(mav)
+            with self._lock:
+                self._stats.rejected[DATAGRAM_TAIL] += left
+        for msg in msgs:
+            self._handle(msg, now)
+        return len(msgs)
 
     def _reconnect(self, exc: BaseException) -> None:
         now = time.monotonic_ns()

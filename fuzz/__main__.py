@@ -6,8 +6,10 @@
     python -m fuzz table                               the corpus table of docs/reliability.md
 
 Targets (``fuzz.targets.TARGETS``): ``mcap``, ``tlog``, ``dataflash`` (``open_log`` on a file of
-that type), ``config`` (the TOML loaders) and ``filter`` (``NavigationFilter.push`` on a damaged
-simulated approach). Without a corpus directory the target's seeds are written to a temporary
+that type), ``config`` (the TOML loaders), ``filter`` (``NavigationFilter.push`` on a damaged
+simulated approach), ``image`` (``vision.image`` and ``MarkerDetector.detect`` on decoded
+PNG/JPEG bytes, raw arrays and painted frames) and ``link`` (datagrams into
+``MavlinkLink.receive_datagram``, no socket). Without a corpus directory the target's seeds are written to a temporary
 one. Crashing inputs are written to ``fuzz-findings/<target>-crash-<sha1>`` (libFuzzer's
 ``-artifact_prefix``); replay one with ``python -m fuzz <target> fuzz-findings/<file>``.
 
@@ -53,6 +55,8 @@ def main(argv: list[str]) -> int:
         import datasets.config  # noqa: F401
         import fusion.filter  # noqa: F401
         import faults.scenario  # noqa: F401
+        import vision.detector  # noqa: F401
+        import datasets.mavlink_link  # noqa: F401
     target = targets.TARGETS.get(name)
     if target is None:
         print(f"unknown target {name!r}; known: {', '.join(targets.TARGETS)}", file=sys.stderr)

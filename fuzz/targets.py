@@ -440,6 +440,205 @@ def _filter_input(data: bytes) -> None:
     run_filter(stream, "NavigationFilter.push")
 
 
+# --- images into the detector ------------------------------------------------------------------
+#: dtypes a raw fuzzed frame is read as (the second byte of an ``image`` input picks one)
+IMAGE_DTYPES = ("u1", "<u2", ">u2", "<f4", ">f8", "i1", "?", "<i4", "<f2", "c8")
+#: image sides a raw fuzzed frame takes (the camera's 1280 x 1024 among them)
+IMAGE_SIDES = (0, 1, 15, 16, 17, 64, 480, 640, 1024, 1280)
+
+
+@functools.lru_cache(maxsize=1)
+def detector():
+    """The detector of the image corpus: camera ``c2land``, marker ``loan09``."""
+    from datasets.camera import load_camera
+    from datasets.runway import load_marker
+    from vision import MarkerDetector
+
+    return MarkerDetector(load_camera("c2land"), load_marker("loan09"))
+
+
+def check_image(image: Any, where: str) -> Any:
+    """``vision.image.to_gray_u8`` then ``MarkerDetector.detect`` on ``image``; check the contract.
+
+    ``to_gray_u8`` returns a C-contiguous ``(H, W)`` uint8 array or raises ``ImageError``;
+    ``detect`` never raises and returns a Detection that is detected (with a finite pose and
+    key features) or says why not. Returns the Detection.
+    """
+    from vision.detector import Detection
+    from vision.image import ImageError, to_gray_u8
+
+    try:
+        gray = to_gray_u8(image)
+        if not (isinstance(gray, np.ndarray) and gray.dtype == np.uint8 and gray.ndim == 2
+                and gray.flags.c_contiguous):
+            raise Finding(f"{where}: to_gray_u8 gave {type(gray).__name__} "
+                          f"{getattr(gray, 'dtype', '')} {getattr(gray, 'shape', '')}")
+    except ImageError:
+        pass
+    except Finding:
+        raise
+    except Exception as exc:
+        raise Finding(f"{where}: {type(exc).__name__} escaped to_gray_u8: {exc}") from exc
+    try:
+        det = detector().detect(image)
+    except Exception as exc:
+        raise Finding(f"{where}: {type(exc).__name__} escaped detect: {exc}") from exc
+    if not isinstance(det, Detection):
+        raise Finding(f"{where}: detect returned {type(det).__name__}")
+    if det.detected:
+        for name in ("R_CtoR", "p_CinR_m", "uv_key_px", "cov_pose", "cov_key"):
+            if not np.all(np.isfinite(getattr(det, name))):
+                raise Finding(f"{where}: detected, but {name} is not finite")
+    elif not det.reason:
+        raise Finding(f"{where}: not detected and no reason given")
+    return det
+
+
+def _painted(b: "_Bytes") -> np.ndarray:
+    """A camera-sized frame: a fuzzed background level and noise, then up to 12 filled
+    quadrangles of fuzzed corners and brightness (bar-like shapes reach the later stages)."""
+    import cv2
+
+    h, w = detector().camera.intrinsics.height_px, detector().camera.intrinsics.width_px
+    img = np.full((h, w), b.take(256), np.uint8)
+    noise = b.take(32)
+    for _ in range(1 + b.take(12)):
+        if not b.left():
+            break
+        pts = np.array([[b.take(w + 200) - 100, b.take(h + 200) - 100] for _ in range(4)],
+                       np.int32)
+        cv2.fillConvexPoly(img, pts, int(b.take(256)))
+    if noise:
+        rng = np.random.default_rng(b.take(1 << 16))
+        img = np.clip(img + rng.normal(0.0, noise, img.shape), 0, 255).astype(np.uint8)
+    return img
+
+
+def _raw_image(b: "_Bytes", rest: bytes) -> np.ndarray:
+    """An array of fuzzed dtype, shape and channels filled (tiled) with the remaining bytes."""
+    dtype = np.dtype(IMAGE_DTYPES[b.take(len(IMAGE_DTYPES))])
+    ndim = (2, 3, 3, 4, 1)[b.take(5)]
+    h, w = IMAGE_SIDES[b.take(len(IMAGE_SIDES))], IMAGE_SIDES[b.take(len(IMAGE_SIDES))]
+    shape = {1: (h * w,), 2: (h, w), 3: (h, w, (1, 2, 3, 4, 5)[b.take(5)]), 4: (h, w, 3, 1)}[ndim]
+    n = int(np.prod(shape)) * dtype.itemsize
+    raw = rest[b.pos:] or b"\0"
+    buf = (raw * (n // len(raw) + 1))[:n]
+    img = np.frombuffer(buf, dtype=dtype).reshape(shape)
+    if b.take(2):  # a strided view, as a crop of a bigger frame gives
+        img = np.repeat(img, 2, axis=1)[:, ::2] if img.ndim >= 2 else img
+    return img
+
+
+def _image_input(data: bytes) -> None:
+    if not data:
+        return
+    import cv2
+
+    mode, b = data[0] % 3, _Bytes(data[1:])
+    if mode == 0:  # encoded PNG/JPEG bytes, as a file or a video frame gives them
+        buf = np.frombuffer(data[1:], np.uint8)
+        img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED) if buf.size else None
+        if img is None:
+            return  # cannot decode: reported as unreadable by the callers
+        check_image(img, f"detect(imdecode of {buf.size} bytes)")
+    elif mode == 1:
+        img = _raw_image(b, data[1:])
+        check_image(img, f"detect(raw {img.dtype} {img.shape})")
+    else:
+        check_image(_painted(b), "detect(painted frame)")
+
+
+def _image_seeds() -> list[bytes]:
+    import cv2
+
+    from datasets.camera import load_camera
+    from datasets.render import Renderer, RenderOptions, camera_pose_on_approach
+    from datasets.runway import load_runway
+
+    seeds = []
+    cam = load_camera("c2land")
+    # 150 m before the threshold on the 3 deg slope (``runwaynav render``'s default pose): the
+    # marker is detected in both encodings, so the seeds reach every stage of the detector
+    h_m = 450.0 * math.tan(math.radians(3.0))
+    R, p = camera_pose_on_approach(150.0, h_m, 0.0, 0.0, -math.degrees(math.atan2(h_m, 300.0)))
+    frame = Renderer(cam, load_runway("loan09"), RenderOptions.preset("default"), seed=1).render(R, p)
+    gray = frame.image if frame.image.ndim == 2 else cv2.cvtColor(frame.image, cv2.COLOR_BGR2GRAY)
+    ok, enc = cv2.imencode(".jpg", gray, [cv2.IMWRITE_JPEG_QUALITY, 60])  # 57 kB (a PNG: 670)
+    seeds.append(b"\x00" + enc.tobytes())
+    ok, enc = cv2.imencode(".png", gray // 64 * 64, [cv2.IMWRITE_PNG_COMPRESSION, 9])
+    seeds.append(b"\x00" + enc.tobytes())
+    ok, small = cv2.imencode(".png", np.zeros((20, 20, 3), np.uint8))
+    seeds.append(b"\x00" + small.tobytes())
+    seeds += [b"\x01" + bytes([0, 1, 8, 9, 0]) + bytes(range(256)),
+              b"\x01" + bytes([2, 2, 6, 6, 3, 1]) + bytes(64),
+              b"\x02" + bytes([20, 4, 3]) + bytes(range(0, 256, 7)) * 3]
+    return seeds
+
+
+# --- the live link's datagrams -------------------------------------------------------------------
+#: signing key of the ``link`` target's signed variant
+LINK_KEY = bytes(range(32))
+
+
+def split_datagrams(data: bytes) -> list[bytes]:
+    """Datagrams of a ``link`` input: each is a length byte (0-255) and that many bytes."""
+    out, pos = [], 0
+    while pos < len(data):
+        n = data[pos]
+        out.append(data[pos + 1:pos + 1 + n])
+        pos += 1 + n
+    return out
+
+
+def feed_link(data: bytes, where: str = "MavlinkLink.receive_datagram") -> Any:
+    """Feed a ``link`` input to an offline :class:`~datasets.mavlink_link.MavlinkLink`: the first
+    byte picks the options (bit 0 signing with :data:`LINK_KEY`, bit 1 ``accept_system=1``,
+    bit 2 a queue of 8, bit 3 ignore ``(1, 2)``), the rest is datagrams
+    (:func:`split_datagrams`). Checks that nothing escapes, every queued item is a record or a
+    LinkEvent, the queue stays bounded and the counters add up. Returns the link's stats."""
+    from datasets.mavlink_link import LinkEvent, LinkOptions, MavlinkLink
+
+    flags = data[0] if data else 0
+    options = LinkOptions("offline", signing_key=LINK_KEY if flags & 1 else None,
+                          accept_system=1 if flags & 2 else None,
+                          queue_size=8 if flags & 4 else 10_000,
+                          ignore_ids=((1, 2),) if flags & 8 else ())
+    link = MavlinkLink.offline(options)
+    parsed = 0
+    try:
+        for k, dgram in enumerate(split_datagrams(data[1:])):
+            parsed += link.receive_datagram(dgram, now=(k + 1) * 1_000_000)
+            if k % 16 == 15:
+                link.get_items()
+        items = link.get_items()
+        stats = link.stats()
+    except Exception as exc:
+        raise Finding(f"{where}: {type(exc).__name__} escaped: {exc}") from exc
+    if len(items) > options.queue_size:
+        raise Finding(f"{where}: {len(items)} items queued, the bound is {options.queue_size}")
+    for _, item in items:
+        if not isinstance(item, (Record, LinkEvent)):
+            raise Finding(f"{where}: queued a {type(item).__name__}")
+    if not (stats.accepted <= stats.packets == parsed):
+        raise Finding(f"{where}: {stats.packets} packets counted, {parsed} parsed, "
+                      f"{stats.accepted} accepted")
+    return stats
+
+
+def _link_seeds() -> list[bytes]:
+    def framed(flags: int, packets: list[bytes], join: int = 1) -> bytes:
+        dgrams = [b"".join(packets[i:i + join]) for i in range(0, len(packets), join)]
+        return bytes([flags]) + b"".join(bytes([len(d)]) + d for d in dgrams if len(d) < 256)
+
+    v1, v2 = builders.mavlink(1), builders.mavlink(2)
+    signed = builders.mavlink(2, key=LINK_KEY)
+    return [framed(0, builders.telemetry_packets(v2, 12)),
+            framed(2, builders.telemetry_packets(v1, 12), join=3),
+            framed(1 | 2, builders.telemetry_packets(signed, 12)),
+            framed(4, [bytes(range(200))] + builders.telemetry_packets(v2, 12)),
+            framed(8, builders.telemetry_packets(builders.mavlink(2, system=7), 6))]
+
+
 TARGETS: dict[str, Target] = {t.name: t for t in (
     _log_target("mcap", ".mcap"),
     _log_target("tlog", ".tlog"),
@@ -448,4 +647,10 @@ TARGETS: dict[str, Target] = {t.name: t for t in (
                      "fusion/faults)", _config_input, _config_seeds),
     Target("filter", "NavigationFilter.push on a damaged simulated approach", _filter_input,
            lambda: [b"", bytes(range(24)), b"\x00\x05\x02\x11" * 4]),
+    Target("image", "vision.image checks + MarkerDetector.detect (first byte: 0 PNG/JPEG bytes "
+                    "through cv2.imdecode, 1 a raw array of fuzzed dtype/shape, 2 a painted "
+                    "camera frame)", _image_input, _image_seeds),
+    Target("link", "live link datagrams into MavlinkLink.receive_datagram, no socket (first "
+                   "byte: signing/system/queue/ignore options, then length-prefixed "
+                   "datagrams)", lambda data: feed_link(data), _link_seeds),
 )}

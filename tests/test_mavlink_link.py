@@ -157,3 +157,25 @@ def test_bad_options(kw, key):
     args = {"connection": "udpin:127.0.0.1:14550", **kw}
     with pytest.raises(ConfigError, match=key):
         LinkOptions(**args)
+
+
+def test_stream_transports_keep_frames_that_span_reads():
+    # TCP: frames cut across reads are joined (only datagrams are parsed whole)
+    from datasets.mavlink_link import _is_datagram
+
+    class Stream:  # pymavlink's serial and TCP connections have no UDP port
+        port = None
+
+    assert not _is_datagram(Stream())
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    _, m = _mav()
+    joined = b"".join(_stream(m, 30))
+    with MavlinkLink(LinkOptions(f"tcpin:127.0.0.1:{port}")) as link:
+        with socket.create_connection(("127.0.0.1", port), timeout=5) as c:
+            for k in range(0, len(joined), 7):  # 7-byte writes: every frame spans reads
+                c.sendall(joined[k:k + 7])
+                time.sleep(0.0005)
+            got = _collect(link, 33)  # 30 IMU samples, 3 GPS fixes
+    assert sum(isinstance(r, ImuSample) for r in got) == 30

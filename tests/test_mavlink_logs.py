@@ -3,6 +3,7 @@ import math
 import os
 import random
 import struct
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -302,3 +303,148 @@ def test_autopilot_estimates_round_trip_through_mcap(tmp_path, log171):
     path = write_records(tmp_path / "ap.mcap", est)
     back = read_records(path)
     assert len(back) == len(est) and all(a == b for a, b in zip(back, est))
+
+
+# --- the DataFlash parser against pymavlink's DFReader ----------------------------------------
+@needs_logs
+@pytest.mark.parametrize("path", [LOG171, LOG80K, PLANE], ids=lambda p: p.name)
+def test_dataflash_parser_equals_pymavlink_dfreader(path):
+    from benchmarks.bench_replay_log import dfreader_read  # the reader's path before
+
+    want, ref, want_meta, left = dfreader_read(path)
+    r = DataflashReader(path)
+    got = r.read_all()
+    rep = r.report()
+    assert len(got) == len(want) > 0
+    bad = [k for k, (a, b) in enumerate(zip(got, want)) if not a == b]
+    assert not bad, (len(bad), got[bad[0]], want[bad[0]])
+    assert r.metadata == want_meta
+    assert rep.messages == ref.messages
+    assert rep.used == ref.used
+    assert list(rep.streams) == list(ref.streams)
+    assert {k: (s.count, s.first_t_ns, s.last_t_ns) for k, s in rep.streams.items()} == \
+        {k: (s.count, s.first_t_ns, s.last_t_ns) for k, s in ref.streams.items()}
+    assert rep.time_events == ref.time_events and rep.time_events_dropped == ref.time_events_dropped
+    # the only differences: the damage this reader counts (pymavlink says nothing of it)
+    tail = "incomplete record at the end of the file"
+    assert rep.rejected == ref.rejected + Counter({tail: 1} if left else {})
+    assert rep.warnings[:len(ref.warnings)] == ref.warnings
+    assert len(rep.warnings) == len(ref.warnings) + (1 if left else 0)
+    assert (path == LOG80K) == bool(left)  # its last 2 bytes are a cut record
+
+
+def _df_log(tmp_path, fmts, records, name="t.bin"):
+    from fuzz.builders import _df_fmt
+
+    head = _df_fmt(0x80, "FMT", "BBnNZ", "Type,Length,Name,Format,Columns", 89)
+    path = tmp_path / name
+    path.write_bytes(head + b"".join(fmts) + b"".join(records))
+    return path
+
+
+def test_every_format_char_decodes_as_pymavlink_does(tmp_path):
+    # every DataFlash format character (two types: a Format field holds 16), at zero, all-ones
+    # and random values, against pymavlink's DFMessage: the same values of the same types
+    from pymavlink import DFReader
+
+    from datasets.logs import dataflash
+    from fuzz.builders import _df_fmt
+
+    rng = random.Random(5)
+    fmts, recs, names = [], [], {}
+    for tid, chars in ((0x90, "abBghHiIfnN"), (0x91, "ZcCeELdMqQ")):
+        cols = ",".join(f"F{c}{k}" for k, c in enumerate(chars))
+        st = "<" + "".join(DFReader.FORMAT_TO_STRUCT[c][0] for c in chars)
+        size = struct.calcsize(st)
+        name = f"T{tid:x}"
+        names[name] = cols.split(",")
+        fmts.append(_df_fmt(tid, name, chars, cols, 3 + size))
+        for k in range(40):
+            body = bytearray(rng.randrange(256) for _ in range(size))
+            if k == 0:
+                body = bytearray(size)
+            elif k == 1:
+                body = bytearray(b"\xff" * size)
+            elif k == 2 and tid == 0x90:  # text: a NUL in the middle, non-UTF-8 bytes after it
+                off = struct.calcsize("<" + "".join(DFReader.FORMAT_TO_STRUCT[c][0]
+                                                    for c in chars[:chars.index("n")]))
+                body[off:off + 4] = b"ab\0\xe9"
+            recs.append(bytes([0xA3, 0x95, tid]) + bytes(body))
+    path = _df_log(tmp_path, fmts, recs)
+    ref = DFReader.DFReader_binary(str(path), zero_time_base=True)
+    want = []
+    while (m := ref.recv_msg()) is not None:
+        if m.get_type() in names:
+            want.append(m)
+    ref.close()
+    raw = path.read_bytes()
+    got = list(dataflash.messages(raw, dataflash.scan(raw), set(names)))
+    assert len(got) == len(want) == 80
+    for g, w in zip(got, want):
+        assert g.get_type() == w.get_type()
+        for col in names[w.get_type()]:
+            a, b = getattr(g, col), getattr(w, col)
+            assert type(a) is type(b), (col, a, b)
+            assert a == b or (a != a and b != b), (col, a, b)  # NaN payloads compare unequal
+    with pytest.raises(AttributeError, match="^VZ$"):
+        got[0].VZ  # noqa: B018 - a missing column is an AttributeError naming it, as in DFMessage
+
+
+def test_fmt_damage_is_one_counted_finding_each(tmp_path):
+    from datasets.logs import dataflash
+    from fuzz.builders import _df_fmt
+
+    good = _df_fmt(0x91, "GOOD", "QH", "TimeUS,V", 3 + 10)
+    bad = [_df_fmt(0x92, "ZERO", "", "", 0),            # shorter than its header: was a hang
+           _df_fmt(0x93, "CHAR", "Q&", "TimeUS,V", 13),  # unknown format character
+           _df_fmt(0x94, "COLS", "QH", "TimeUS", 13),    # columns do not match the format
+           _df_fmt(0x95, "LEN", "QH", "TimeUS,V", 40),   # length other than the format's
+           _df_fmt(0x80, "FMT", "BB", "Type,Length", 5)]  # redefines FMT
+    recs = [b"\xa3\x95\x91" + struct.pack("<QH", 1000 * k, k) for k in range(5)]
+    recs += [b"\xa3\x95" + bytes([t]) + bytes(10) for t in (0x92, 0x93, 0x94, 0x95)]
+    recs += [b"\xa3\x95\x91" + struct.pack("<QH", 9000, 9)]
+    raw = _df_log(tmp_path, [good] + bad, recs).read_bytes()
+    sc = dataflash.scan(raw)
+    assert [r.split(" ")[0] for _, r in sc.bad_formats] == ["'ZERO'", "unknown", "'COLS':",
+                                                           "'LEN'", "redefines"]
+    got = list(dataflash.messages(raw, sc, {"GOOD"}))
+    assert [m.V for m in got] == [0, 1, 2, 3, 4, 9]  # the good type on both sides of the damage
+    assert len(sc.skipped) == 1 and sc.skipped[0][1] == 4 * 13  # one run of 4 skipped messages
+    assert sc.tail is None and sc.n_messages == 1 + 1 + 6
+
+
+def test_a_message_before_its_fmt_is_skipped_and_counted(tmp_path):
+    # ArduPilot writes a type's FMT before its first message; DFReader indexed the whole file
+    # first and also read messages before their FMT. Here they are counted as damaged bytes.
+    from fuzz.builders import _df_fmt
+
+    fmt = _df_fmt(0x91, "GOOD", "QH", "TimeUS,V", 13)
+    early = b"\xa3\x95\x91" + struct.pack("<QH", 1, 1)
+    path = _df_log(tmp_path, [], [early, fmt, b"\xa3\x95\x91" + struct.pack("<QH", 2, 2)])
+    r = DataflashReader(path)
+    r.read_all()
+    assert r.report().rejected["damaged bytes skipped (parser resynchronised)"] == 1
+    assert r.report().messages == 3  # FMT, FMT, the GOOD after its FMT
+
+
+def test_many_definitions_and_empty_types_read_in_linear_time(tmp_path):
+    # a damaged log can redefine a type before every message, or define types without columns
+    # (3-byte records, ArduPilot writes none): each is read, none is quadratic or a hang
+    import time
+
+    from datasets.logs import dataflash
+    from fuzz.builders import _df_fmt
+
+    parts = []
+    for k in range(3000):
+        parts.append(_df_fmt(0x91, "GOOD", "QH", "TimeUS,V", 13))
+        parts.append(b"\xa3\x95\x91" + struct.pack("<QH", k, k % 65536))
+        parts.append(_df_fmt(0x92, "NONE", "", "", 3) + b"\xa3\x95\x92")
+    raw = _df_log(tmp_path, parts, []).read_bytes()
+    t0 = time.process_time()
+    sc = dataflash.scan(raw)
+    got = list(dataflash.messages(raw, sc, {"GOOD", "NONE"}))
+    assert time.process_time() - t0 < 10.0
+    assert [m.V for m in got if m.get_type() == "GOOD"] == list(range(3000))
+    assert sum(m.get_type() == "NONE" and m == () for m in got) == 3000
+    assert not sc.skipped and not sc.bad_formats and sc.tail is None

@@ -1,7 +1,10 @@
 """MAVLink telemetry logs (``.tlog``) and ArduPilot DataFlash logs (``.bin``) as records.
 
-pymavlink does the parsing; this module wraps it behind :class:`~datasets.logs.base.LogReader`
-and maps messages to our records:
+pymavlink parses the MAVLink packets of tlogs (and of the live link); DataFlash records are
+parsed by :mod:`datasets.logs.dataflash` (numpy, several times faster than pymavlink's
+``DFReader`` and robust to the damage that made it hang; that module says why and how much).
+This module wraps both behind :class:`~datasets.logs.base.LogReader` and maps messages to our
+records:
 
 | record | tlog messages | DataFlash messages |
 | --- | --- | --- |
@@ -36,15 +39,12 @@ neither is present the height is AMSL and the report says so.
 Bad messages (CRC errors, values that are NaN or absurd, fixes without a 3D solution) are
 rejected and counted by reason, never passed on. Damage below the message level is counted too:
 bytes the parser skipped to resynchronise, an incomplete last record (a truncated file), FMT
-records pymavlink cannot use (dropped, with the messages they describe); pymavlink's console
-output is captured into the report's warnings instead of being printed. Reports stay bounded on
+records that cannot be used (dropped, with the messages they describe). Reports stay bounded on
 a live link: at most :data:`MAX_TIME_EVENTS` time events and :data:`MAX_REJECTION_KINDS`
 rejection reasons are kept, the rest only counted.
 """
 from __future__ import annotations
 
-import contextlib
-import io
 import logging
 import math
 import os
@@ -77,6 +77,8 @@ MAX_GYRO_RADPS = 40.0
 GYRO_FULL_SCALE_RADPS = math.radians(2000.0) * 0.99
 ACCEL_FULL_SCALE_MPS2 = 16 * G0 * 0.99
 DATAFLASH_MAGIC = b"\xa3\x95"
+#: attribute of a DataFlash message holding its attitude quaternion computed in a batch
+Q_COLUMN = "_q_BtoN_wxyz"
 #: time events kept in a report; later ones are only counted (bounded memory on a live link)
 MAX_TIME_EVENTS = 1000
 #: distinct rejection reasons kept in a report; later ones are counted under one key
@@ -87,8 +89,6 @@ MAX_REJECTION_KINDS = 200
 LOGGED_IMU_NOISE = (0.05, 0.03)
 #: autopilot parameters holding the GNSS receiver delay in ms, in order of preference
 GNSS_DELAY_PARAMS = ("GPS_DELAY_MS", "EK3_GPS_DELAY", "EK2_GPS_DELAY", "EKF_POS_DELAY")
-#: messages read from pymavlink per batch while its console output is captured
-_BATCH = 512
 
 log = logging.getLogger("runwaynav.logs")
 
@@ -241,6 +241,12 @@ class MavlinkDecoder:
 
     def _mappers(self) -> dict[str, Callable[[Any, dict[str, Any]], list[Record]]]:
         raise NotImplementedError
+
+    @property
+    def message_types(self) -> frozenset[str]:
+        """The message types records (or state: origin, home, parameters) come from; a reader
+        may count the others without decoding them."""
+        return frozenset(self._map)
 
     def _flush(self, state: dict[str, Any]) -> list[Record]:
         """Records still held back at the end (none by default)."""
@@ -431,14 +437,17 @@ class MavlinkDecoder:
     def _estimate(self, state: dict[str, Any], mtype: str, t_ns: int, *,
                   lat: float = math.nan, lon: float = math.nan, height: float = math.nan,
                   p_inO: tuple = (math.nan,) * 3, v_inN: tuple = (math.nan,) * 3,
-                  rpy_rad: tuple | None = None, q_wxyz: tuple | None = None) -> list[Record]:
+                  rpy_rad: tuple | None = None, q_wxyz: tuple | None = None,
+                  q_of_rpy: np.ndarray | None = None) -> list[Record]:
+        """``q_of_rpy``: the quaternion of ``rpy_rad`` when the caller already has it (computed
+        for a whole column, :meth:`DataflashDecoder.batch_columns`)."""
         rep: MavlinkLogReport = state["report"]
         rep.streams.setdefault(mtype, StreamStats()).add(t_ns)
         rep.used.setdefault(f"AutopilotEstimate:{mtype}", mtype)
         if rpy_rad is not None:
             if not _finite(*rpy_rad):
                 return self._reject(state, f"{mtype}: non-finite attitude")
-            q = quat_wxyz_from_R(R_from_euler(*rpy_rad))
+            q = quat_wxyz_from_R(R_from_euler(*rpy_rad)) if q_of_rpy is None else q_of_rpy
         elif q_wxyz is not None and _finite(*q_wxyz) and abs(math.hypot(*q_wxyz) - 1) < 1e-3:
             q = np.asarray(q_wxyz, float) / math.hypot(*q_wxyz)
         else:
@@ -732,9 +741,38 @@ class DataflashDecoder(MavlinkDecoder):
             return clock.to_ns(stream, int(value) * _MS, _WRAP_MS * _MS)
         raise ValueError(f"{stream} has no time field")
 
+    #: messages whose Roll/Pitch/Yaw (degrees) become an attitude quaternion
+    ATTITUDE_TYPES = ("XKF1", "NKF1", "EKF1", "AHR2", "ATT")
+
+    @classmethod
+    def batch_columns(cls, mtype: str, columns: dict[str, np.ndarray]) -> dict[str, list]:
+        """Values computed for a whole column at once by a reader that has columns
+        (:mod:`datasets.logs.dataflash`): the attitude quaternion (:data:`Q_COLUMN`) of the
+        :data:`ATTITUDE_TYPES`, None where an angle is not finite. The same numbers as the
+        per-message ``quat_wxyz_from_R(R_from_euler(...))`` (``tests/test_mavlink_logs.py``
+        compares them), for a few microseconds per message instead of about a hundred."""
+        if mtype not in cls.ATTITUDE_TYPES or not all(c in columns for c in ("Roll", "Pitch", "Yaw")):
+            return {}
+        try:
+            rpy = np.stack([np.asarray(columns[c], np.float64) for c in ("Roll", "Pitch", "Yaw")],
+                           axis=1)
+        except (TypeError, ValueError):  # a damaged FMT made them text: per message
+            return {}
+        ok = np.all(np.isfinite(rpy), axis=1)
+        q: list = [None] * len(rpy)
+        if ok.any():
+            r, p, y = np.radians(rpy[ok]).T
+            R = np.moveaxis(R_from_euler(r, p, y), -1, 0)  # (n, 3, 3)
+            for i, qi in zip(np.flatnonzero(ok).tolist(), quat_wxyz_from_R(R)):
+                q[i] = qi
+        return {Q_COLUMN: q}
+
     def _mappers(self) -> dict[str, Callable[[Any, dict[str, Any]], list[Record]]]:
         def primary(msg: Any) -> bool:
             return int(getattr(msg, "I", 0) or 0) == 0
+
+        def rpy_rad(msg: Any) -> tuple[float, float, float]:
+            return tuple(math.radians(a) for a in (msg.Roll, msg.Pitch, msg.Yaw))
 
         def instance(msg: Any, state: dict[str, Any], field_: str | None = None):
             """(stream name, time, primary?) of a multi-instance message; non-primary
@@ -818,7 +856,7 @@ class DataflashDecoder(MavlinkDecoder):
                 state.setdefault("no_origin", Counter())[mtype] += 1
             return self._estimate(state, mtype, t, p_inO=(msg.PN, msg.PE, msg.PD),
                                   v_inN=(msg.VN, msg.VE, msg.VD),
-                                  rpy_rad=tuple(math.radians(a) for a in (msg.Roll, msg.Pitch, msg.Yaw)))
+                                  rpy_rad=rpy_rad(msg), q_of_rpy=getattr(msg, Q_COLUMN, None))
 
         def pos(msg: Any, state: dict[str, Any]) -> list[Record]:
             t = self._time(msg, state, "POS")
@@ -827,12 +865,12 @@ class DataflashDecoder(MavlinkDecoder):
         def ahr2(msg: Any, state: dict[str, Any]) -> list[Record]:
             t = self._time(msg, state, "AHR2")
             return self._estimate(state, "AHR2", t, lat=msg.Lat, lon=msg.Lng, height=msg.Alt,
-                                  rpy_rad=tuple(math.radians(a) for a in (msg.Roll, msg.Pitch, msg.Yaw)))
+                                  rpy_rad=rpy_rad(msg), q_of_rpy=getattr(msg, Q_COLUMN, None))
 
         def att(msg: Any, state: dict[str, Any]) -> list[Record]:
             t = self._time(msg, state, "ATT")
             return self._estimate(state, "ATT", t,
-                                  rpy_rad=tuple(math.radians(a) for a in (msg.Roll, msg.Pitch, msg.Yaw)))
+                                  rpy_rad=rpy_rad(msg), q_of_rpy=getattr(msg, Q_COLUMN, None))
 
         def orgn(msg: Any, state: dict[str, Any]) -> list[Record]:
             if int(getattr(msg, "Type", 0) or 0) == 0:  # 0: EKF origin, 1: AHRS home
@@ -882,6 +920,7 @@ class MavlinkLogReader(LogReader):
         self._problem: DatasetError | None = None
         self._metadata: dict[str, str] = {}
         self._damage = _Damage()
+        self._decoder: MavlinkDecoder | None = None
 
     def _messages(self) -> Iterator[Any]:
         raise NotImplementedError
@@ -924,6 +963,7 @@ class MavlinkLogReader(LogReader):
         if self._records is not None:
             return
         decoder = self.DECODER(**self._options)
+        self._decoder = decoder
         self._report = decoder.report
         self._damage = _Damage()
         out: list[Record] = []
@@ -973,222 +1013,46 @@ class TlogReader(MavlinkLogReader):
             conn.close()
 
 class DataflashReader(MavlinkLogReader):
-    """ArduPilot DataFlash binary log (``.bin``): FMT-described records."""
+    """ArduPilot DataFlash binary log (``.bin``): FMT-described records, parsed by
+    :mod:`datasets.logs.dataflash` (not pymavlink: its module docstring says why)."""
 
     DECODER = DataflashDecoder
 
     def _messages(self) -> Iterator[Any]:
-        from pymavlink import DFReader
+        from datasets.logs import dataflash
 
-        with open(self.path, "rb") as fh:
-            head = fh.read(2)
-        if head != DATAFLASH_MAGIC:
-            raise DatasetError(self.path, f"not a DataFlash log (starts with {head!r}, expected "
-                               f"{DATAFLASH_MAGIC!r})", offset=0)
+        try:
+            raw = self.path.read_bytes()
+        except OSError as exc:
+            raise DatasetError(self.path, f"cannot read the file: {exc}") from exc
+        if raw[:2] != DATAFLASH_MAGIC:
+            raise DatasetError(self.path, f"not a DataFlash log (starts with {raw[:2]!r}, "
+                               f"expected {DATAFLASH_MAGIC!r})", offset=0)
+        sc = dataflash.scan(raw)
         damage = self._damage
-
-        def open_reader(path: Path) -> Any:
-            with damage.console(native=True):  # pymavlink prints what it skips: count it
-                return DFReader.DFReader_binary(str(path), zero_time_base=True)
-
-        short = _without_short_fmts(self.path, damage)  # pymavlink would loop on them
-        base = self.path if short is None else short
-        try:
-            reader = open_reader(base)
-        except Exception:  # its index pass stops at a FMT (or FMTU) it cannot use
-            reader = None
-            for repair in (_without_bad_fmts, _readable_prefix):  # drop them, else cut there
-                n_bad = len(damage.bad_formats)
-                copy = repair(base, damage, open_reader)
-                if copy is None:
-                    continue
-                try:
-                    reader = open_reader(copy)
-                    break
-                except Exception:  # this repair did not do: forget what it noted
-                    del damage.bad_formats[n_bad:]
-                    damage.cut_at = None
-                    continue
-                finally:
-                    copy.unlink()  # the reader keeps its mapping of the file
-            if reader is None:
-                raise
-        finally:
-            if short is not None:
-                short.unlink()
-        try:
-            ended = False
-            while not ended:
-                batch = []
-                with damage.console():
-                    for _ in range(_BATCH):
-                        start = reader.offset
-                        msg = reader.recv_msg()
-                        if msg is None:
-                            ended = True
-                            break
-                        if reader.offset <= start:  # a FMT declaring < 3 bytes: pymavlink would
-                            damage.skipped(start, 1)  # return this message forever; step past
-                            reader.offset = start + 1
-                            reader.remaining = reader.data_len - reader.offset
-                            continue
-                        skipped = reader.offset - start - msg.fmt.len
-                        if skipped > 0:  # bytes between records that are not a record
-                            damage.skipped(start, skipped)
-                        batch.append(msg)
-                yield from batch
-            left = reader.data_len - reader.offset
-            if left > 0:
-                damage.tail(reader.offset, left)
-        finally:
-            reader.close()
-
-
-def _dataflash_boundaries(data: bytes) -> list[int]:
-    """Offsets where a DataFlash record starts, walking the FMT-declared lengths from the start
-    until the framing breaks."""
-    lengths = {0x80: 89}
-    out, off = [0], 0
-    while off + 3 <= len(data) and data[off:off + 2] == DATAFLASH_MAGIC:
-        size = lengths.get(data[off + 2])
-        if size is None or size < 3 or off + size > len(data):
-            break
-        if data[off + 2] == 0x80 and size >= 5:
-            lengths[data[off + 3]] = data[off + 4]
-        off += size
-        out.append(off)
-    return out
-
-
-def _temp_copy(data: bytes) -> Path:
-    import tempfile
-
-    with tempfile.NamedTemporaryFile(prefix="runwaynav-", suffix=".bin", delete=False) as fh:
-        fh.write(data)
-    return Path(fh.name)
-
-
-def _readable_prefix(path: Path, damage: "_Damage", open_reader: Callable[[Path], Any]) -> Path | None:
-    """A temporary copy of the longest whole-record prefix pymavlink can open (binary search
-    over the record boundaries); None if there is none. The rest is counted as unreadable."""
-    data = path.read_bytes()
-    bounds = _dataflash_boundaries(data)
-
-    def opens(end: int) -> bool:
-        copy = _temp_copy(data[:end])
-        try:
-            open_reader(copy).close()
-            return True
-        except Exception:
-            return False
-        finally:
-            copy.unlink()
-
-    lo, hi = 0, len(bounds) - 1  # bounds[lo] opens (0: nothing), bounds[hi + 1:] do not
-    while lo < hi:
-        mid = (lo + hi + 1) // 2
-        if opens(bounds[mid]):
-            lo = mid
-        else:
-            hi = mid - 1
-    if lo == 0:
-        return None
-    damage.unreadable(bounds[lo], len(data) - bounds[lo])
-    return _temp_copy(data[:bounds[lo]])
-
-
-def _without_short_fmts(path: Path, damage: "_Damage") -> Path | None:
-    """A temporary copy without the FMT records that declare a message shorter than its 3-byte
-    header (pymavlink's reader, even its constructor, then returns one message forever without
-    moving on); None, without copying, if there are none (the usual case)."""
-    import mmap
-
-    with open(path, "rb") as fh, mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) as data:
-        short = []
-        start = data.find(DATAFLASH_MAGIC + b"\x80")
-        while start != -1:
-            if start + 5 <= len(data) and data[start + 4] < 3:
-                short.append(start)
-            start = data.find(DATAFLASH_MAGIC + b"\x80", start + 1)
-        if not short:
-            return None
-        copy = bytearray(data)
-    for off in short:
-        copy[off:off + 2] = b"\0\0"
-        damage.bad_format(off)
-    return _temp_copy(bytes(copy))
-
-
-def _without_bad_fmts(path: Path, damage: "_Damage", open_reader: Any = None) -> Path | None:
-    """A temporary copy of a DataFlash log whose FMT records pymavlink cannot build (a format
-    character it does not know, undecodable text) have their header erased, so it skips them
-    (and the messages they describe) as damaged bytes; None if there are none."""
-    from pymavlink import DFReader
-
-    data = bytearray(path.read_bytes())
-    bad = []
-    start = data.find(DATAFLASH_MAGIC + b"\x80")
-    while start != -1 and start + 89 <= len(data):
-        body = bytes(data[start + 3:start + 89])
-        try:
-            with damage.console():
-                f = DFReader.DFFormat(body[0], DFReader.null_term(body[2:6]), body[1],
-                                      DFReader.null_term(body[6:22]),
-                                      DFReader.null_term(body[22:86]))
-            if len(f.columns) != len(f.msg_mults):  # FMTU processing would index past it
-                raise ValueError("columns do not match the format")
-        except Exception:
-            bad.append(start)
-        start = data.find(DATAFLASH_MAGIC + b"\x80", start + 1)
-    if not bad:
-        return None
-    for off in bad:
-        data[off:off + 2] = b"\0\0"
-        damage.bad_format(off)
-    return _temp_copy(bytes(data))
+        for off, n in sc.skipped:
+            damage.skipped(off, n)
+        for off, reason in sc.bad_formats:
+            damage.bad_format(off, reason)
+        if sc.tail is not None:
+            damage.tail(*sc.tail)
+        decoder = self._decoder
+        assert isinstance(decoder, DataflashDecoder)
+        fed = 0
+        for msg in dataflash.messages(raw, sc, decoder.message_types, decoder.batch_columns):
+            fed += 1
+            yield msg
+        decoder.report.messages += sc.n_messages - fed  # the types no record comes from
 
 
 class _Damage:
-    """Byte-level damage a reader stepped over: resynchronisations, an incomplete last record and
-    pymavlink's console messages (captured, so they neither clutter the output nor go uncounted).
-    """
+    """Byte-level damage a reader stepped over: resynchronisations, dropped FMT records and an
+    incomplete last record; :meth:`into` counts them in the report and says them in words."""
 
     def __init__(self) -> None:
         self.skips: list[tuple[int, int]] = []  # (offset, bytes)
         self.tail_at: tuple[int, int] | None = None  # (offset, bytes)
-        self.bad_formats: list[int] = []  # offsets of FMT records dropped
-        self.cut_at: tuple[int, int] | None = None  # (offset, bytes) pymavlink cannot index
-        self.noise = io.StringIO()
-
-    @contextlib.contextmanager
-    def console(self, native: bool = False) -> Iterator[None]:
-        """Capture pymavlink's prints; ``native`` also captures file descriptor 2, where its
-        compiled DataFlash indexer prints one line per damaged byte."""
-        with contextlib.ExitStack() as stack:
-            if native:
-                stack.enter_context(self._native_stderr())
-            stack.enter_context(contextlib.redirect_stdout(self.noise))
-            stack.enter_context(contextlib.redirect_stderr(self.noise))
-            yield
-
-    @contextlib.contextmanager
-    def _native_stderr(self) -> Iterator[None]:
-        import tempfile
-
-        try:
-            saved = os.dup(2)
-        except OSError:  # no standard error to capture
-            yield
-            return
-        with tempfile.TemporaryFile() as tmp:
-            os.dup2(tmp.fileno(), 2)
-            try:
-                yield
-            finally:
-                os.dup2(saved, 2)
-                os.close(saved)
-                tmp.seek(0)
-                self.noise.write(tmp.read(1 << 20).decode("utf-8", "replace"))
+        self.bad_formats: list[tuple[int, str]] = []  # (offset, reason) of FMT records dropped
 
     def skipped(self, offset: int, n: int) -> None:
         self.skips.append((offset, n))
@@ -1196,11 +1060,8 @@ class _Damage:
     def tail(self, offset: int, n: int) -> None:
         self.tail_at = (offset, n)
 
-    def bad_format(self, offset: int) -> None:
-        self.bad_formats.append(offset)
-
-    def unreadable(self, offset: int, n: int) -> None:
-        self.cut_at = (offset, n)
+    def bad_format(self, offset: int, reason: str) -> None:
+        self.bad_formats.append((offset, reason))
 
     def into(self, report: MavlinkLogReport, path: Path) -> None:
         """Count what was found as rejections and say it in the report's warnings (and log)."""
@@ -1212,22 +1073,14 @@ class _Damage:
                          f"first at offset {self.skips[0][0]}")
         if self.bad_formats:
             report.rejected["unusable FMT record (its messages skipped)"] += len(self.bad_formats)
+            off, reason = self.bad_formats[0]
             found.append(f"{len(self.bad_formats)} damaged FMT record(s) dropped (the first at "
-                         f"offset {self.bad_formats[0]}): the messages they describe are skipped")
-        if self.cut_at is not None:
-            off, n = self.cut_at
-            report.rejected["unreadable after damage (file read up to it)"] += 1
-            found.append(f"pymavlink cannot index past offset {off} (damaged FMT/FMTU records): "
-                         f"the last {n} byte(s) were not read")
+                         f"offset {off}: {reason}): the messages they describe are skipped")
         if self.tail_at is not None:
             report.rejected["incomplete record at the end of the file"] += 1
             off, n = self.tail_at
             found.append(f"the last {n} byte(s) (from offset {off}) are not a complete record: "
                          "the file is truncated or its end is damaged")
-        lines = [ln for ln in self.noise.getvalue().splitlines() if ln.strip()]
-        if lines:
-            found.append(f"pymavlink reported {len(lines)} parse problem(s), the first: "
-                         f"{lines[0][:120]!r}")
         for text in found:
             report.warnings.append(text)
             log.info("%s: %s", path, text)

@@ -50,3 +50,68 @@ def test_cli_detect_names_unreadable_files(tmp_path, capsys):
     for name in (*files, "missing.png"):
         line = next(ln for ln in out.out.splitlines() if name in ln)
         assert "not detected" in line and "unreadable image" in line
+
+
+def test_the_image_fuzz_target_keeps_the_contract_on_its_seeds():
+    # the `image` fuzz target's checks (fuzz.targets.check_image) on its seeds: a rendered
+    # frame (JPEG) is detected, the other seeds are refused with a reason
+    from fuzz import targets
+
+    target = targets.TARGETS["image"]
+    seeds = target.seeds()
+    for seed in seeds:
+        target.one_input(seed)  # raises Finding on a breach
+    import cv2
+    det = targets.check_image(cv2.imdecode(np.frombuffer(seeds[0][1:], np.uint8),
+                                           cv2.IMREAD_UNCHANGED), "seed 0")
+    assert det.detected
+
+
+@pytest.mark.xfail(strict=True, raises=AssertionError,
+                   reason="vision/quads.py side_pairs (owner: vision): found by the "
+                   "`image` fuzzer, a camera-sized frame of diagonal stripes takes 2.6 s CPU "
+                   "(another such frame 18 s), 100x a normal frame, before 'no bar candidates'")
+def test_diagonal_stripes_are_refused_quickly():
+    import time
+
+    from fuzz import targets
+
+    # a 0..255 ramp with one dark pixel, 257 bytes repeated over 1280 x 1024: each row is the
+    # one above shifted by 5 px
+    tile = np.insert(np.arange(256).astype(np.uint8), 233, 14)
+    img = np.resize(tile, 1024 * 1280).reshape(1024, 1280)
+    t0 = time.process_time()
+    det = targets.detector().detect(img)
+    assert not det.detected and det.reason
+    assert time.process_time() - t0 < 0.5  # a normal frame: 0.02-0.1 s
+
+
+#: found by the `image` fuzzer (run 2, libFuzzer's out-of-memory artifact): this pattern repeated
+#: over a 1280 x 1024 uint8 frame made `detect` take 12.9 s CPU and 3.8 GB peak RSS
+OOM_PATTERN = bytes.fromhex(
+    "000102030405060708090a0b0c0d0e0f101112131415161718191a1b1c1d1e1f2021" + "e7" * 46 +
+    "22232425262728292a2b2c2d2e2f30313233343536373839ba3b3c3d3e3f404142434445464748494a4b4c"
+    "2d2e2f303132333435363738393a3b3c3d3e3f404142434445464748494a4b4c4d4e4f50510000000398"
+    + "00" * 78 + "7a7b7c7d7e7f808182838485868788898a8b8c8d8e8f909192939495969798999a9b9c9d9e9f"
+    "a0a1a2a3a4a5a6a7a8a9aaabacadaeafb0b1b2b3b4b5b6b7b8b9babbbcbdbebfc0c1c2c3c4e5e6e7"
+    + "00" * 19 + "fbfcfdfeff")
+
+
+@pytest.mark.skipif(not __import__("os").environ.get("RUNWAYNAV_SLOW_FINDINGS"),
+                    reason="13 s and 3.8 GB while open: set RUNWAYNAV_SLOW_FINDINGS=1")
+@pytest.mark.xfail(strict=True, raises=AssertionError,
+                   reason="vision/quads.py side_pairs (owner: vision): quadratic "
+                   "memory on diagonal stripes")
+def test_diagonal_stripes_do_not_exhaust_memory():
+    import tracemalloc
+
+    from fuzz import targets
+
+    img = np.resize(np.frombuffer(OOM_PATTERN, np.uint8), 1024 * 1280).reshape(1024, 1280)
+    tracemalloc.start()
+    try:
+        det = targets.detector().detect(img)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert not det.detected and peak < 500e6  # numpy's buffers are traced

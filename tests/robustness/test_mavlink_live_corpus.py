@@ -68,7 +68,7 @@ def test_crc_errors_truncated_frames_unknown_ids_and_mixed_versions():
     assert t == sorted(t)
 
 
-def test_truncated_frames_cost_at_most_the_next_packet():
+def test_truncated_frames_cost_nothing_else():
     v2 = builders.mavlink(2)
     good = builders.telemetry_packets(v2, 50)
     packets = []
@@ -78,8 +78,11 @@ def test_truncated_frames_cost_at_most_the_next_packet():
             packets.append(p[: len(p) // 2])  # a frame cut short; the parser resynchronises
             cut += 1
         packets.append(p)
-    imu, stats = _run(packets, want=50 - 2 * cut)
-    assert len(imu) >= 50 - 2 * cut and _malformed(stats) >= 1
+    imu, stats = _run(packets, want=50)
+    # each cut frame is alone in its datagram: dropped at the datagram's end and counted; the
+    # whole packet in the next datagram is no longer swallowed (it cost up to 2 packets before)
+    assert len(imu) == 50
+    assert stats.rejected["bytes after the last whole packet of a datagram (dropped)"] > 0
 
 
 def test_wrong_system_ids_are_counted():
@@ -118,15 +121,31 @@ def test_garbage_flood_keeps_memory_bounded():
     assert len(stats.rejected) < 20  # reasons are kinds, not one key per packet
 
 
-@pytest.mark.xfail(strict=True, reason="datasets/mavlink_link.py: a false frame start (0xFD) "
-                   "inside a garbage UDP datagram swallows the next datagram (here the "
-                   "HEARTBEAT), so the link stays unlocked; over UDP a packet never spans "
-                   "datagrams, so the parser buffer should be dropped at each datagram's end")
 def test_a_garbage_datagram_does_not_swallow_the_next_one():
+    # was (xfail): a false frame start (0xFD) inside a garbage UDP datagram made the parser wait
+    # for the rest of a "frame" and take it from the next datagram (the HEARTBEAT), so the link
+    # stayed unlocked; over UDP a packet never spans datagrams: the rest is dropped, counted
+    from datasets.mavlink_link import DATAGRAM_TAIL
+
     v2 = builders.mavlink(2)
-    imu, stats = _run([bytes(range(256)) * 4] + builders.telemetry_packets(v2, 20), want=20,
-                      timeout_s=2.0)
+    garbage = bytes(range(256)) * 4
+    imu, stats = _run([garbage] + builders.telemetry_packets(v2, 20), want=20, timeout_s=2.0)
     assert len(imu) == 20
+    # the bytes from the last false frame start on are dropped (counted in bytes)
+    assert 0 < stats.rejected[DATAGRAM_TAIL] < len(garbage)
+
+
+def test_a_packet_cut_at_a_datagram_end_is_dropped_not_joined():
+    # half a packet in one datagram, its other half alone in the next: neither half is a
+    # packet; the packets after both are all read
+    v2 = builders.mavlink(2)
+    good = builders.telemetry_packets(v2, 20)
+    imu_pk = v2.scaled_imu_encode(999_000, 0, 0, -1000, 0, 0, 0, 0, 0, 0).pack(v2)
+    half = len(imu_pk) // 2
+    imu, stats = _run(good[:1] + [imu_pk[:half], imu_pk[half:]] + good[1:], want=20,
+                      timeout_s=2.0)
+    assert len(imu) == 20 and all(r.t_ns != 999_000 * 1_000_000 for r in imu)
+    assert stats.rejected["bytes after the last whole packet of a datagram (dropped)"] == half
 
 
 def test_unknown_message_ids_are_named_as_such():
@@ -135,3 +154,28 @@ def test_unknown_message_ids_are_named_as_such():
     imu, stats = _run(builders.telemetry_packets(v2, 20) + [unknown] * 3, want=20)
     assert not any("wrong system id 0" in k for k in stats.rejected)
     assert any("unknown message id" in k for k in stats.rejected)
+
+
+def test_the_link_fuzz_target_keeps_the_contract_on_its_seeds():
+    # the `link` fuzz target: datagrams into MavlinkLink.receive_datagram, no socket
+    from fuzz import targets
+
+    for seed in targets.TARGETS["link"].seeds():
+        stats = targets.feed_link(seed)  # raises Finding on a breach
+        assert stats.packets > 0
+    plain = targets.feed_link(targets._link_seeds()[0])
+    assert plain.accepted == plain.packets - 1 and plain.system == 1  # one duplicate HEARTBEAT
+
+
+def test_an_offline_link_splits_datagrams_as_the_socket_receiver_does():
+    # the same function the receiver thread calls, without a socket: a garbage datagram with a
+    # false frame start costs nothing after it
+    from datasets.mavlink_link import DATAGRAM_TAIL, LinkOptions, MavlinkLink
+
+    v2 = builders.mavlink(2)
+    link = MavlinkLink.offline(LinkOptions("offline"))
+    assert link.receive_datagram(b"\x00\x01\xfd\x09") == 1  # one BAD_DATA (the prefix)
+    for p in builders.telemetry_packets(v2, 5):
+        assert link.receive_datagram(p) == 1
+    imu = [r for r in link.get() if isinstance(r, ImuSample)]
+    assert len(imu) == 5 and link.stats().rejected[DATAGRAM_TAIL] == 2
