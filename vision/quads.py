@@ -23,7 +23,8 @@ import numpy as np
 from vision.chains import Segments
 from vision.edges import ScanRegion
 
-__all__ = ["QuadOptions", "Quads", "find_quads", "side_pairs", "clamp_region", "line_intersection"]
+__all__ = ["QuadOptions", "Quads", "find_quads", "side_pairs", "clamp_region", "line_intersection",
+           "longest"]
 
 
 @dataclass(frozen=True)
@@ -40,6 +41,11 @@ class QuadOptions:
         tol_px: tolerance of the "segment meets line" tests, px (default 3).
         max_overhang: a horizontal segment longer than the clamp's width at its height by more
             than this fraction of it (plus ``2 tol_px``) does not clamp the pair (default 0.5).
+        max_segments: of each kind (left, right, top, bottom) only the this many longest
+            segments take part (default 600). A rendered or real approach frame has tens
+            (28 left / 21 right on the fuzz corpus' 150 m frame); the cap bounds the pairwise
+            tests, which are quadratic, on texture: a frame of fine diagonal stripes had 9 453 x
+            9 440 side segments and took 13.8 s CPU and 3.8 GB without it.
     """
 
     min_width_px: float = 2.0
@@ -48,6 +54,7 @@ class QuadOptions:
     min_overlap: float = 0.3
     tol_px: float = 3.0
     max_overhang: float = 0.5
+    max_segments: int = 600
 
     def __post_init__(self) -> None:
         if not 0.0 < self.min_width_px < self.max_width_px:
@@ -58,6 +65,8 @@ class QuadOptions:
             raise ValueError("QuadOptions.min_overlap must be within [0, 1]")
         if not self.tol_px >= 0.0:
             raise ValueError("QuadOptions.tol_px must be >= 0")
+        if int(self.max_segments) != self.max_segments or self.max_segments < 1:
+            raise ValueError("QuadOptions.max_segments must be a positive integer")
 
 
 @dataclass(frozen=True)
@@ -155,35 +164,61 @@ def _clamping(hor: Segments, l0, l1, r0, r1, tol: float, overhang: float) -> np.
     return ok
 
 
+def longest(segments: Segments, n: int) -> np.ndarray:
+    """Indices of the ``n`` longest segments, in their original order (all when fewer)."""
+    if len(segments) <= n:
+        return np.arange(len(segments))
+    return np.sort(np.argpartition(-segments.length_px, n - 1)[:n])
+
+
+def _subset(segments: Segments, idx: np.ndarray) -> Segments:
+    return Segments(segments.kind, segments.p0_px[idx], segments.p1_px[idx],
+                    segments.n_points[idx], segments.strength[idx], segments.rms_px[idx])
+
+
+#: the pairwise tests run in blocks of at most this many (row, column) elements
+_BLOCK = 1 << 18
+
+
 def side_pairs(left: Segments, right: Segments, options: QuadOptions = QuadOptions()
                ) -> tuple[np.ndarray, np.ndarray]:
     """The left / right segment pairs that can form a clamp: ``(li, ri)`` indices.
 
     Each left segment is paired with its ``neighbours`` nearest right segments to its right
     (``min_width_px .. max_width_px`` away at its mid height) that overlap it vertically by at
-    least ``min_overlap`` of the shorter one.
+    least ``min_overlap`` of the shorter one. Only the ``max_segments`` longest of each side
+    take part; the indices are into ``left`` and ``right``.
     """
     e = np.zeros(0, np.intp)
     if len(left) == 0 or len(right) == 0:
         return e, e
-    lm = 0.5 * (left.p0_px + left.p1_px)
-    # x of each right segment's line at each left segment's mid height
-    xr = _x_at(right.p0_px[None], right.p1_px[None], lm[:, None, 1])
-    dx = xr - lm[:, None, 0]
-    lt, lb = left.p0_px[:, 1], left.p1_px[:, 1]
-    rt, rb = right.p0_px[:, 1], right.p1_px[:, 1]
-    overlap = np.minimum(lb[:, None], rb[None]) - np.maximum(lt[:, None], rt[None])
-    shorter = np.minimum((lb - lt)[:, None], (rb - rt)[None])
-    with np.errstate(invalid="ignore"):
-        ok = (dx >= options.min_width_px) & (dx <= options.max_width_px)
-    ok &= overlap >= options.min_overlap * shorter
-    dx = np.where(ok, dx, np.inf)
-    k = min(int(options.neighbours), dx.shape[1])
-    nearest = np.argsort(dx, axis=1)[:, :k]
-    li = np.repeat(np.arange(len(left)), k)
-    ri = nearest.ravel()
-    valid = np.isfinite(dx[li, ri])
-    return li[valid], ri[valid]
+    sel_l, sel_r = longest(left, options.max_segments), longest(right, options.max_segments)
+    lp0, lp1 = left.p0_px[sel_l], left.p1_px[sel_l]
+    rp0, rp1 = right.p0_px[sel_r], right.p1_px[sel_r]
+    lm = 0.5 * (lp0 + lp1)
+    lt, lb = lp0[:, 1], lp1[:, 1]
+    rt, rb = rp0[:, 1], rp1[:, 1]
+    k = min(int(options.neighbours), len(sel_r))
+    rows = max(1, _BLOCK // len(sel_r))
+    out_l, out_r = [], []
+    for a in range(0, len(sel_l), rows):
+        b = min(a + rows, len(sel_l))
+        # x of each right segment's line at each left segment's mid height
+        xr = _x_at(rp0[None], rp1[None], lm[a:b, None, 1])
+        dx = xr - lm[a:b, None, 0]
+        overlap = np.minimum(lb[a:b, None], rb[None]) - np.maximum(lt[a:b, None], rt[None])
+        shorter = np.minimum((lb[a:b] - lt[a:b])[:, None], (rb - rt)[None])
+        with np.errstate(invalid="ignore"):
+            ok = (dx >= options.min_width_px) & (dx <= options.max_width_px)
+        ok &= overlap >= options.min_overlap * shorter
+        dx = np.where(ok, dx, np.inf)
+        nearest = np.argsort(dx, axis=1)[:, :k]
+        li = np.repeat(np.arange(a, b), k)
+        ri = nearest.ravel()
+        valid = np.isfinite(dx[li - a, ri])
+        out_l.append(li[valid])
+        out_r.append(ri[valid])
+    return sel_l[np.concatenate(out_l)], sel_r[np.concatenate(out_r)]
 
 
 def clamp_region(left: Segments, right: Segments, li: np.ndarray, ri: np.ndarray,
@@ -226,6 +261,8 @@ def find_quads(left: Segments, right: Segments, top: Segments, bottom: Segments,
     li, ri = side_pairs(left, right, options) if pairs is None else pairs
     if li.size == 0:
         return Quads.empty()
+    top = _subset(top, longest(top, options.max_segments))
+    bottom = _subset(bottom, longest(bottom, options.max_segments))
     l0, l1 = left.p0_px[li], left.p1_px[li]
     r0, r1 = right.p0_px[ri], right.p1_px[ri]
     tol = options.tol_px

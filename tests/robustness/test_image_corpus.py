@@ -67,11 +67,10 @@ def test_the_image_fuzz_target_keeps_the_contract_on_its_seeds():
     assert det.detected
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="vision/quads.py side_pairs (owner: vision): found by the "
-                   "`image` fuzzer, a camera-sized frame of diagonal stripes takes 2.6 s CPU "
-                   "(another such frame 18 s), 100x a normal frame, before 'no bar candidates'")
 def test_diagonal_stripes_are_refused_quickly():
+    # was (found by the `image` fuzzer): 2.6 s CPU (another such frame 18 s) in
+    # vision/quads.py side_pairs, 100x a normal frame; now QuadOptions.max_segments caps the
+    # quadratic pairwise tests (0.26 s measured)
     import time
 
     from fuzz import targets
@@ -97,12 +96,8 @@ OOM_PATTERN = bytes.fromhex(
     + "00" * 19 + "fbfcfdfeff")
 
 
-@pytest.mark.skipif(not __import__("os").environ.get("RUNWAYNAV_SLOW_FINDINGS"),
-                    reason="13 s and 3.8 GB while open: set RUNWAYNAV_SLOW_FINDINGS=1")
-@pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="vision/quads.py side_pairs (owner: vision): quadratic "
-                   "memory on diagonal stripes")
 def test_diagonal_stripes_do_not_exhaust_memory():
+    # was: 9 453 x 9 440 side segments, 13.8 s CPU and 3.8 GB in side_pairs
     import tracemalloc
 
     from fuzz import targets
@@ -115,3 +110,28 @@ def test_diagonal_stripes_do_not_exhaust_memory():
     finally:
         tracemalloc.stop()
     assert not det.detected and peak < 500e6  # numpy's buffers are traced
+
+
+def test_side_pairs_cap_keeps_the_longest_segments_and_indexes_the_originals():
+    from vision.chains import Segments
+    from vision.edges import EdgeKind
+    from vision.quads import QuadOptions, longest, side_pairs
+
+    def segs(kind, x, length):
+        n = len(x)
+        p0 = np.column_stack([x, np.full(n, 100.0)])
+        p1 = np.column_stack([x, 100.0 + np.asarray(length, float)])
+        return Segments(kind, p0, p1, np.full(n, 10), np.ones(n), np.zeros(n))
+
+    # left segments at x = 0, 10, ..., the long ones at odd positions; one right at x = 500
+    n = 20
+    lengths = np.where(np.arange(n) % 2 == 1, 80.0, 40.0)
+    left = segs(EdgeKind.LEFT, 10.0 * np.arange(n), lengths)
+    right = segs(EdgeKind.RIGHT, np.array([300.0]), [80.0])
+    top3 = longest(left, 3)
+    assert len(top3) == 3 and set(top3) <= set(range(1, n, 2)) and list(top3) == sorted(top3)
+    assert list(longest(left, n + 5)) == list(range(n))
+    li, ri = side_pairs(left, right, QuadOptions())
+    assert sorted(li) == list(range(n)) and set(ri) == {0}
+    li, ri = side_pairs(left, right, QuadOptions(max_segments=5))
+    assert len(li) == 5 and all(i % 2 == 1 for i in li) and set(ri) == {0}
