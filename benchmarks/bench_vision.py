@@ -7,7 +7,10 @@ OpenCV is limited to one thread) of ``MarkerDetector.detect`` on rendered
 per-stage medians, and the ratio against a baseline run in the same process: one full-frame
 3 x 3 ``cv2.Sobel`` pass (CV_16S) on the same image, timed the same way. CPU time and the ratio
 are what to compare between runs: on a shared machine wall time also counts the other jobs.
-Targets of issue 4: median <= 16 ms at 2048 x 1536 and <= 8 ms at 1280 x 1024.
+Targets of issue 4: median <= 16 ms at 2048 x 1536 and <= 8 ms at 1280 x 1024. The detector's
+compiled kernels (``vision.kernels``, numba) are loaded or compiled by the first
+``MarkerDetector`` of the process; that and its first call are reported separately, the timed
+figures are steady state.
 """
 from __future__ import annotations
 
@@ -89,7 +92,12 @@ def main() -> None:
     narrow = load_camera("sztaki-narrow")
     for camera, target_ms in ((narrow, 16.0), (_scaled(narrow, 1280, 1024), 8.0)):
         frames = _frames(camera, runway)
+        # the first detector of a process loads the compiled kernels of vision.kernels (numba's
+        # cache; compiles them if the cache is missing or stale): reported, not timed below
+        t_first = time.perf_counter()
         detector = MarkerDetector(camera, runway.marker)
+        detector.detect(frames[0])
+        first_s = time.perf_counter() - t_first
         per_frame = []
         detected = 0
         gray = cv2.cvtColor(frames[0], cv2.COLOR_BGR2GRAY)
@@ -112,5 +120,8 @@ def main() -> None:
         print("  stages (median ms): " + ", ".join(f"{k} {np.median(v):.1f}"
                                                    for k, v in stages.items())
               + f", 5-6 refine+pose {med - sum(np.median(v) for v in stages.values()):.1f}")
+        print("  constructor + first call (kernel cache load or compile, first camera only): "
+              f"{first_s:.2f} s wall; "
+              "the figures above are steady state (every frame detected once before timing)")
         print(f"  baseline: one full-frame cv2.Sobel 3x3 {sobel_ms:.3f} ms CPU; "
               f"detect / Sobel = {med / sobel_ms:.0f}x (target {target_ms / sobel_ms:.0f}x)")

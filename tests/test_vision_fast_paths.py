@@ -19,7 +19,10 @@ from vision.chains import ChainOptions, _components, _main_branch, chain_segment
     chain_segments_many
 from vision.edges import EdgeKind, EdgeOptions, ScanRegion, column_scan, detect_edges
 from vision.quads import clamp_region, find_quads, side_pairs
-from vision.refine import _contrast, _corners, _fit_lines, _TopView, top_view
+from vision.kernels import edge_points
+from vision.pose import homography_from_points
+from vision.refine import (RefineOptions, _contrast, _corners, _edge_points, _fit_lines,
+                           _round_top_view, _Side, _side_table, _TopView, top_view)
 
 from test_vision_images import approach_pose, render_marker_image, small_camera
 
@@ -332,3 +335,133 @@ def test_top_view_is_exact_bilinear_resampling():
     tv = top_view(g, cam, H, (10.3, 60.3), (20.0, 50.0), (1.0, 1.0))
     ref = 0.7 * g[20:51, 10:61].astype(float) + 0.3 * g[20:51, 11:62]
     assert np.abs(tv.image - ref).max() < 1e-3
+
+
+@pytest.mark.parametrize("distance_m, lateral_m, jitter_px", [(60.0, 0.0, 0.0), (150.0, 4.0, 0.8),
+                                                             (400.0, -6.0, 0.3)])
+def test_compiled_edge_search_equals_the_numpy_reference(distance_m, lateral_m, jitter_px):
+    """The compiled edge search of stage 5 (``vision.kernels.edge_points``, every side in one
+    pass) gives the points of the numpy formulation (``_edge_points``, sides grouped by window
+    size) on the top view of a rendered marker, with and without the weight floor and from a
+    homography off by up to ``jitter_px`` (the first round's start)."""
+    cam = small_camera()
+    R, p = approach_pose(distance_m, lateral_m=lateral_m)
+    img, corners, _ = render_marker_image(cam, MARKER, R, p, seed=3)
+    gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+    uv = corners + np.random.default_rng(1).normal(0.0, jitter_px, corners.shape)
+    H = homography_from_points(MARKER.corners_inR_m()[:, :, [0, 2]], uv)
+    o = RefineOptions()
+    tv, along_z, along_x, px_x, px_z = _round_top_view(gray, cam, MARKER, H, o)
+    tab = _side_table(MARKER, tv, px_x, px_z, o)
+    index, across, lo, hi, start, n_pos, moment, sign = tab
+    assert len(index) == 4 * MARKER.n_bars
+    for floor in (0.0, 0.15):
+        got_uv, got_side = edge_points(
+            along_z, along_x, tv.valid, H, tv.x0_m, tv.z0_m, tv.sx, tv.sz, *tab,
+            np.where(across, tv.sx / px_x, tv.sz / px_z), np.where(across, 0.0, floor),
+            float(o.min_strength))
+        sides = [_Side(int(index[i]), np.arange(lo[i], hi[i] + 1), int(start[i]), int(n_pos[i]),
+                       int(moment[i]), bool(across[i]), float(sign[i]))
+                 for i in range(len(index))]
+        ref = [_edge_points(tv, along_z, H, [sd for sd in sides if sd.across_cols],
+                            o.min_strength, tv.sx / px_x),
+               _edge_points(tv, along_x, H, [sd for sd in sides if not sd.across_cols],
+                            o.min_strength, tv.sz / px_z, floor)]
+        ref_uv = np.concatenate([r[0] for r in ref])
+        ref_side = np.concatenate([r[1] for r in ref])
+        # the same points per side, in line order (the reference groups sides by window size)
+        a, b = np.argsort(got_side, kind="stable"), np.argsort(ref_side, kind="stable")
+        assert len(got_side) == len(ref_side) > 20 * MARKER.n_bars
+        assert np.array_equal(got_side[a], ref_side[b])
+        np.testing.assert_allclose(got_uv[a], ref_uv[b], rtol=0, atol=1e-9)
+
+
+# --- stage 4 --------------------------------------------------------------------------------------
+def _reference_dp(unary, base, later, delta, wm, u, ratios, penalty, w_ratio, max_missing, B):
+    """The matching DP as whole-array numpy operations per (position, previous position)."""
+    m = len(unary)
+    K = B + 1
+    C = np.full((B, m, K), np.inf)
+    back = np.full((B, m, K, 2), -1, dtype=np.int64)
+    for b in range(B):
+        if b <= max_missing:
+            C[b, :, 1] = unary + penalty * b
+        for a in range(max(0, b - 1 - max_missing), b):
+            D = ratios[a, b] * wm
+            r = (np.sum((delta - D[:, :, None] * u[:, None, :]) ** 2, axis=2)
+                 / np.maximum(D, 1e-9) ** 2)
+            pair = np.where(later, base + w_ratio * r, np.inf)
+            cand = C[a][:, None, :] + pair[:, :, None]
+            best_i = np.argmin(cand, axis=0)
+            best = np.take_along_axis(cand, best_i[None], axis=0)[0] + penalty * (b - a - 1) \
+                + unary[:, None]
+            new = np.full((m, K), np.inf)
+            new[:, 1:] = best[:, :-1]
+            ni = np.full((m, K), -1)
+            ni[:, 1:] = best_i[:, :-1]
+            better = new < C[b]
+            C[b] = np.where(better, new, C[b])
+            back[b, :, :, 0] = np.where(better, a, back[b, :, :, 0])
+            back[b, :, :, 1] = np.where(better, ni, back[b, :, :, 1])
+    return C, back
+
+
+@given(seed=st.integers(0, 10_000), m=st.integers(1, 14), max_missing=st.integers(0, 3))
+def test_compiled_matching_dp_equals_the_numpy_recursion(seed, m, max_missing):
+    from vision.kernels import match_dp
+    from vision.matching import pattern_ratios
+
+    rng = np.random.default_rng(seed)
+    B = MARKER.n_bars
+    ratios = pattern_ratios([0.5 * (b.x_left_m + b.x_right_m) for b in MARKER.bars],
+                            [b.width_m for b in MARKER.bars])
+    near = np.sort(rng.uniform(0, 400, m))[:, None] * [1.0, 0.05] + rng.normal(0, 2, (m, 2))
+    unary = rng.uniform(0, 0.5, m)
+    base = rng.uniform(0, 0.3, (m, m))
+    later = np.triu(np.ones((m, m), bool), k=1)
+    delta = near[None, :, :] - near[:, None, :]
+    w = rng.uniform(5, 30, m)
+    wm = 0.5 * (w[:, None] + w[None, :])
+    ang = rng.normal(0, 0.05, m)
+    u = np.column_stack([np.cos(ang), np.sin(ang)])
+    C = np.full((B, m, B + 1), np.inf)
+    back = np.full((B, m, B + 1, 2), -1, dtype=np.int64)
+    match_dp(C, back, unary, base, later, delta, wm, u, ratios, 0.6, 1.0, max_missing)
+    C_ref, back_ref = _reference_dp(unary, base, later, delta, wm, u, ratios, 0.6, 1.0,
+                                    max_missing, B)
+    assert np.array_equal(np.isinf(C), np.isinf(C_ref))
+    np.testing.assert_allclose(C[np.isfinite(C)], C_ref[np.isfinite(C_ref)], rtol=1e-13)
+    assert np.array_equal(back, back_ref)
+
+
+# --- stages 5 / 6: homography ---------------------------------------------------------------------
+@given(seed=st.integers(0, 10_000), n_bars=st.integers(1, 6),
+       noise=st.sampled_from([0.0, 0.05, 0.5]))
+def test_compiled_homography_equals_cv2_find_homography(seed, n_bars, noise):
+    """``homography_from_points`` (normalised DLT + least squares, compiled) reprojects the
+    corners of whole bars (as the detector uses it) where ``cv2.findHomography(src, dst, 0)``
+    does, to 1e-3 px."""
+    from vision.pose import homography_from_points
+
+    rng = np.random.default_rng(seed)
+    bars = np.sort(rng.permutation(MARKER.n_bars)[:n_bars])
+    src = MARKER.corners_inR_m()[bars][:, :, [0, 2]].reshape(-1, 2)
+    n = len(src)
+    H0 = np.array([[30.0, -5.0, 600.0], [0.5, -3.0, 700.0], [0.0, -0.004, 1.0]])
+    H0 = H0 * (1 + rng.normal(0, 0.05, (3, 3)))
+    q = np.column_stack([src, np.ones(n)]) @ H0.T
+    dst = q[:, :2] / q[:, 2:] + rng.normal(0, noise, (n, 2))
+    ref, _ = cv2.findHomography(src, dst, 0)
+    got = homography_from_points(src, dst)
+    assert got[2, 2] == 1.0
+    p_ref = cv2.perspectiveTransform(src[None], ref)[0]
+    p_got = cv2.perspectiveTransform(src[None], got)[0]
+    assert np.abs(p_got - p_ref).max() < 1e-3
+
+
+def test_homography_of_collinear_points_is_refused():
+    from vision.pose import PoseError, homography_from_points
+
+    src = np.column_stack([np.arange(6.0), np.zeros(6)])
+    with pytest.raises(PoseError):
+        homography_from_points(src, src * 3.0 + 1.0)

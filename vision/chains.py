@@ -17,10 +17,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import connected_components
-
 from vision.edges import EdgeKind, EdgePoints
+from vision.kernels import sorted_components
 
 __all__ = ["ChainOptions", "Segments", "chain_segments", "chain_segments_many"]
 
@@ -175,31 +173,9 @@ def _components(line: np.ndarray, pos: np.ndarray, length: int, link_px: int
     order = np.argsort(key, kind="stable")
     ks = key[order]
     # same line: the next point, if at most link_px further; next line: every point with pos
-    # within +-link_px (a CSR adjacency, built directly in node order)
-    same = np.zeros(n, np.int64)
-    same[:-1] = (ks[1:] - ks[:-1]) <= link_px
-    lo = np.searchsorted(ks, ks + stride - link_px, side="left")
-    hi = np.searchsorted(ks, ks + stride + link_px, side="right")
-    cnt = hi - lo
-    deg = same + cnt
-    indptr = np.zeros(n + 1, np.int64)
-    np.cumsum(deg, out=indptr[1:])
-    total = int(indptr[-1])
-    indices = np.empty(total, np.int64)
-    has = np.nonzero(same)[0]
-    indices[indptr[has]] = has + 1
-    j = np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt, cnt)  # rank in its range
-    indices[np.repeat(indptr[:-1] + same, cnt) + j] = np.repeat(lo, cnt) + j
-    graph = csr_matrix((np.ones(total), indices, indptr), shape=(n, n))
-    n_comp, lab_sorted = connected_components(graph, directed=False)
-    # number the components by their first point in scan order (scipy's labels already are,
-    # as it labels from the lowest unlabelled node; checked, not assumed)
-    run = np.maximum.accumulate(lab_sorted)
-    if lab_sorted[0] != 0 or np.any(np.diff(run) > 1):
-        _, first = np.unique(lab_sorted, return_index=True)
-        rank = np.empty(n_comp, np.int64)
-        rank[np.argsort(first)] = np.arange(n_comp)
-        lab_sorted = rank[lab_sorted]
+    # within +-link_px; the components by union-find in one compiled pass (vision.kernels),
+    # numbered by their first point in scan order
+    n_comp, lab_sorted = sorted_components(ks, int(stride), int(link_px))
     lab = np.empty(n, np.int64)
     lab[order] = lab_sorted + 1
     return n_comp + 1, lab

@@ -36,6 +36,7 @@ from datasets.runway import Marker
 from vision.chains import ChainOptions, chain_segments_many
 from vision.edges import EdgeKind, EdgeOptions, column_scan, row_scan
 from vision.image import ImageError, to_gray_u8
+from vision.kernels import warm_up as warm_up_kernels
 from vision.matching import Match, MatchOptions, match_marker
 from vision.pose import (PoseError, PoseFit, consistent_pose_covariance, homography_from_points,
                          ippe_poses, key_features,
@@ -188,6 +189,8 @@ class MarkerDetector:
             raise TypeError(f"camera must be a datasets.camera.Camera, got {type(camera)}")
         if not isinstance(marker, Marker):
             raise TypeError(f"marker must be a datasets.runway.Marker, got {type(marker)}")
+        # the compiled kernels are loaded here (once per process), not by the first frame
+        warm_up_kernels()
         self.camera = camera
         self.marker = marker
         self.options = options
@@ -381,6 +384,11 @@ class MarkerDetector:
                 score = (score[0], -1)
             if best is None or score > best[2]:
                 best = (refined, ok, score)
+            if score[0] == B:
+                # every bar confirmed: no other reading can confirm more, and one that confirms
+                # all as well would need bright bars at pattern positions beyond the marker
+                # (the readings are shifts by whole bars); the DP's reading comes first
+                break
         if best is None:  # no reading left a bar in the top view: the match is refuted
             return None, np.zeros(B, bool)
         return best[0], best[1]
@@ -466,7 +474,7 @@ class MarkerDetector:
         (``d = 4.5`` m) or bars 0-2 as 3-5 (``d = 15`` m)."""
         xc, w = self._x_centre_m, self._width_m
         pos = np.nonzero(confirmed)[0]
-        if pos.size == 0:
+        if pos.size == 0 or pos.size == len(xc):  # none, or all: no other reading
             return np.zeros(0)
         out = []
         for d in np.unique(np.round(xc - xc[pos[0]], 9)):

@@ -30,6 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from vision.kernels import match_dp
 from vision.quads import Quads
 
 __all__ = ["MatchOptions", "Match", "match_marker", "pattern_ratios"]
@@ -147,34 +148,18 @@ def match_marker(quads: Quads, x_centre_m, width_m, options: MatchOptions = Matc
     delta = near_mid[None, :, :] - near_mid[:, None, :]  # (i, j, 2)
     max_missing = max(0, B - int(o.min_matched))
     K = B + 1  # matched count 0..B
-    INF = np.inf
-    C = np.full((B, m, K), INF)
+    C = np.full((B, m, K), np.inf)
     back = np.full((B, m, K, 2), -1, dtype=np.int64)  # (previous position, previous candidate)
-    for b in range(B):
-        if b <= max_missing:  # route starts here: b bars missing before
-            C[b, :, 1] = unary + o.missing_penalty * b
-        for a in range(max(0, b - 1 - max_missing), b):
-            D = ratios[a, b] * wm  # expected near-mid distance, px (i, j)
-            exp = D[:, :, None] * u[:, None, :]
-            r = np.sum((delta - exp) ** 2, axis=2) / np.maximum(D, 1e-9) ** 2
-            pair = np.where(later, base + o.w_ratio * r, INF)  # (i, j)
-            skip = o.missing_penalty * (b - a - 1)
-            # cand[i, j, k] = C[a, i, k] + pair[i, j]
-            cand = C[a][:, None, :] + pair[:, :, None]
-            best_i = np.argmin(cand, axis=0)  # (j, k)
-            best = np.take_along_axis(cand, best_i[None], axis=0)[0] + skip + unary[:, None]
-            new = np.full((m, K), INF)
-            new[:, 1:] = best[:, :-1]
-            ni = np.full((m, K), -1)
-            ni[:, 1:] = best_i[:, :-1]
-            better = new < C[b]
-            C[b] = np.where(better, new, C[b])
-            back[b, :, :, 0] = np.where(better, a, back[b, :, :, 0])
-            back[b, :, :, 1] = np.where(better, ni, back[b, :, :, 1])
+    # the recursion over positions, previous positions, candidates and counts in one compiled
+    # loop (vision.kernels.match_dp)
+    match_dp(C, back, np.ascontiguousarray(unary, float), np.ascontiguousarray(base, float),
+             later, np.ascontiguousarray(delta, float), np.ascontiguousarray(wm, float),
+             np.ascontiguousarray(u, float), np.ascontiguousarray(ratios, float),
+             float(o.missing_penalty), float(o.w_ratio), int(max_missing))
     # finish: bars after the last matched one are missing
     total = C + o.missing_penalty * (B - 1 - np.arange(B))[:, None, None]
     k_ok = (B - np.arange(K)) <= max_missing
-    total[:, :, ~k_ok] = INF
+    total[:, :, ~k_ok] = np.inf
     flat = int(np.argmin(total))
     cost = float(total.ravel()[flat])
     if not np.isfinite(cost):

@@ -3,7 +3,8 @@
 Everything here works in **undistorted** pixels (the ideal pinhole camera with the same ``K``).
 
 * :func:`homography_from_points` -- ``H_RtoU`` mapping marker-plane points ``(x_R, z_R, 1)`` to
-  undistorted pixels (DLT, ``cv2.findHomography`` with all points).
+  undistorted pixels (normalised DLT refined by least squares on the reprojection error, as
+  ``cv2.findHomography`` with all points; compiled in :mod:`vision.kernels`).
 * :func:`pose_from_homography` -- decomposition of seed 000 eq. (2): for points on ``Y_R = 0``,
   ``p_C = R_RtoC (x, 0, z) + t``, so ``K^-1 H ~ [r1 r3 t]``; the columns are scaled to unit length,
   ``r2 = r3 x r1`` and the matrix projected onto SO(3). With the plane known and the camera in
@@ -28,7 +29,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from datasets.frames import skew, so3_exp
+from datasets.frames import skew
+from vision.kernels import homography_lsq, pnp_gauss_newton
 
 __all__ = [
     "PoseError", "PoseFit", "project_inR", "homography_from_points", "pose_from_homography",
@@ -64,8 +66,13 @@ def homography_from_points(xz_inR_m: np.ndarray, uv_px: np.ndarray) -> np.ndarra
     ok = np.all(np.isfinite(src), axis=1) & np.all(np.isfinite(dst), axis=1)
     if ok.sum() < 4:
         raise PoseError(f"a homography needs 4 points, got {int(ok.sum())}")
-    H, _ = cv2.findHomography(src[ok], dst[ok], 0)
-    if H is None or not np.all(np.isfinite(H)) or abs(H[2, 2]) < 1e-15:
+    # what cv2.findHomography(src, dst, 0) computes (normalised DLT, then least squares on the
+    # reprojection error), compiled: ~5x less time for the 8-24 marker corners
+    try:
+        H, good = homography_lsq(np.ascontiguousarray(src[ok]), np.ascontiguousarray(dst[ok]), 20)
+    except np.linalg.LinAlgError:
+        good = False
+    if not good or not np.all(np.isfinite(H)) or abs(H[2, 2]) < 1e-15:
         raise PoseError("degenerate point configuration for the homography")
     return H / H[2, 2]
 
@@ -166,39 +173,27 @@ def refine_pose(K: np.ndarray, R_CtoR: np.ndarray, p_CinR_m: np.ndarray, P_inR_m
     Raises:
         PoseError: if the normal matrix is singular or a point goes behind the camera.
     """
-    R, p = np.array(R_CtoR, float), np.array(p_CinR_m, float)
-    P = np.asarray(P_inR_m, float)
-    uv = np.asarray(uv_px, float)
-    W = np.linalg.inv(np.asarray(cov_uv_px2, float))
-    it = 0
-    info = np.eye(6)
-    for it in range(1, max_iterations + 1):
-        p_C = (P - p) @ R
-        if np.any(p_C[:, 2] <= 1e-6):
-            raise PoseError("a marker point is behind the camera")
-        r = uv - project_inR(K, R, p, P)
-        J = pose_point_jacobian(K, R, p, P)
-        WJ = (W @ J).reshape(-1, 6)  # stacked W_i J_i
-        Jf = J.reshape(-1, 6)
-        info = Jf.T @ WJ
-        g = WJ.T @ r.reshape(-1)
-        try:
-            d = np.linalg.solve(info, g)
-        except np.linalg.LinAlgError:
-            raise PoseError("singular normal matrix in planar PnP") from None
-        R = R @ so3_exp(d[:3])
-        p = p + R @ d[3:]
-        if float(d @ d) < tol**2:
-            break
-    r = uv - project_inR(K, R, p, P)
-    J = pose_point_jacobian(K, R, p, P)
-    info = J.reshape(-1, 6).T @ (W @ J).reshape(-1, 6)
+    # C-contiguous float64 throughout: one compiled specialisation of the kernel
+    R, p = np.ascontiguousarray(R_CtoR, float), np.ascontiguousarray(p_CinR_m, float)
+    P = np.ascontiguousarray(P_inR_m, float)
+    uv = np.ascontiguousarray(uv_px, float)
+    W = np.ascontiguousarray(np.linalg.inv(np.asarray(cov_uv_px2, float)))
+    # the iterations in one compiled loop (vision.kernels): per iteration the normal equations
+    # of all points, the solve and the Pose3 update, as the numpy formulation
+    # (pose_point_jacobian, project_inR) would do them in ~40 small array operations
+    try:
+        R, p, it, info, ss, status = pnp_gauss_newton(
+            np.ascontiguousarray(K, float), R, p, P, uv, W, int(max_iterations), float(tol))
+    except np.linalg.LinAlgError:
+        raise PoseError("singular normal matrix in planar PnP") from None
+    if status == 1:
+        raise PoseError("a marker point is behind the camera")
     cond = np.linalg.cond(info)
     if not np.isfinite(cond) or cond > 1e15:
         raise PoseError("planar PnP information matrix is singular")
     cov = np.linalg.inv(info)
     cov = 0.5 * (cov + cov.T)
-    rms = float(np.sqrt(np.mean(np.sum(r * r, axis=1))))
+    rms = float(np.sqrt(ss / len(P)))
     return PoseFit(R, p, cov, rms, it)
 
 

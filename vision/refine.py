@@ -31,6 +31,7 @@ import cv2
 import numpy as np
 
 from datasets.camera import Camera
+from vision.kernels import edge_points, fit_lines, line_corners
 from vision.pose import PoseError, homography_from_points
 
 __all__ = ["RefineOptions", "Refined", "top_view", "refine_corners", "shifted_contrasts"]
@@ -164,6 +165,9 @@ def top_view(gray: np.ndarray, camera: Camera, H_RtoU: np.ndarray, x_range_m, z_
         M = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]]) @ T
         flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
         img = cv2.warpPerspective(roi, M, (nx, nz), flags=flags, borderMode=cv2.BORDER_REPLICATE)
+        if np.all((uv >= 0) & (uv <= np.array([wd - 1, h - 1]))):
+            # the four corners inside the image: so is the whole (convex) top view
+            return _TopView(img, np.ones((nz, nx), bool), x0m, z0m, float(sx), float(sz))
         # valid: top-view pixels whose source lies inside the image (the ROI is clipped to it)
         ones = np.ones(roi.shape, np.uint8)
         valid = cv2.warpPerspective(ones, M, (nx, nz),
@@ -270,7 +274,7 @@ def _edge_points(tv: _TopView, img: np.ndarray, H: np.ndarray, sides: list[_Side
         for _ in range(2):  # mean shift: centre the window on the centroid, not the first max
             win = np.clip(k[:, None] + offs, 0, D - 1)
             w = np.maximum(dk[rows, win], 0.0)
-            sw = w.sum(axis=1)
+            sw = w.sum(axis=1, dtype=np.float64)  # float64 sums: independent of the order
             with np.errstate(invalid="ignore", divide="ignore"):
                 c = (w * win).sum(axis=1) / sw
             k = np.where(sw > 0, np.clip(np.rint(c), m, D - 1 - m), k).astype(int)
@@ -286,7 +290,7 @@ def _edge_points(tv: _TopView, img: np.ndarray, H: np.ndarray, sides: list[_Side
         else:
             xs, zs = tv.x0_m + li / tv.sx, tv.z0_m + t / tv.sz
         uv = _to_image(H, xs, zs)
-        sw = w.sum(axis=1)
+        sw = w.sum(axis=1, dtype=np.float64)
         good = sw > 0
         out_uv.append((w[good, :, None] * uv[good]).sum(axis=1) / sw[good, None])
         out_side.append(index[good])
@@ -304,38 +308,10 @@ def _fit_lines(pts: np.ndarray, side: np.ndarray, n_sides: int, min_points: int)
     from the centroid. Sides with fewer than ``min_points`` points (before the rejection) have
     ``n = 0``.
     """
-    found = np.bincount(side, minlength=n_sides) >= min_points
-    keep = np.ones(len(pts), bool)
-    for rnd in range(2):
-        wk = keep.astype(np.float64)
-        n = np.bincount(side, wk, n_sides)
-        nn = np.maximum(n, 1.0)
-        c = np.column_stack([np.bincount(side, wk * pts[:, 0], n_sides),
-                             np.bincount(side, wk * pts[:, 1], n_sides)]) / nn[:, None]
-        q = pts - c[side]
-        sxx = np.bincount(side, wk * q[:, 0] ** 2, n_sides)
-        syy = np.bincount(side, wk * q[:, 1] ** 2, n_sides)
-        sxy = np.bincount(side, wk * q[:, 0] * q[:, 1], n_sides)
-        # principal axis of the 2 x 2 scatter matrix (closed form)
-        ang = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)
-        d = np.column_stack([np.cos(ang), np.sin(ang)])
-        nrm = np.column_stack([-d[:, 1], d[:, 0]])
-        res = np.sum(q * nrm[side], axis=1)
-        sigma = np.sqrt(np.bincount(side, wk * res**2, n_sides) / nn)
-        sigma = np.where(n > 2, sigma, 0.0)
-        if rnd == 1:
-            break
-        new = keep & (np.abs(res) <= np.maximum(3.0 * sigma[side], 0.3))
-        # refit a side only if something was rejected and at least 3 points remain
-        n_new = np.bincount(side, new.astype(np.float64), n_sides)
-        redo = (n_new < n) & (n_new >= 3)
-        if not redo.any():
-            break
-        keep = np.where(redo[side], new, keep)
-    along = np.sum(q * d[side], axis=1)
-    S = np.bincount(side, wk * along**2, n_sides)
-    n = np.where(found, n, 0.0)
-    return c, d, nrm, sigma, n, S
+    # the sums per side in one compiled pass (vision.kernels.fit_lines), in point order as
+    # np.bincount would take them
+    return fit_lines(np.ascontiguousarray(pts, np.float64), np.ascontiguousarray(side, np.int64),
+                     int(n_sides), int(min_points))
 
 
 def _corners(fits, la: np.ndarray, lb: np.ndarray, floor: float):
@@ -343,24 +319,14 @@ def _corners(fits, la: np.ndarray, lb: np.ndarray, floor: float):
     with the normal offset variance ``var_i(s) = sigma_i^2 (1/n_i + s^2 / S_i)`` of line i at
     the corner (``s`` along the line from its centroid), ``Sigma = N^-1 diag(var_1, var_2)
     N^-T``; NaN where the lines are (nearly) parallel."""
-    c, d, nrm, sigma, n, S = fits
-    N = np.stack([nrm[la], nrm[lb]], axis=-2)  # (..., 2, 2)
-    det = N[..., 0, 0] * N[..., 1, 1] - N[..., 0, 1] * N[..., 1, 0]
-    bad = np.abs(det) < 1e-6
-    N = np.where(bad[..., None, None], np.eye(2), N)
-    rhs = np.stack([np.sum(nrm[la] * c[la], -1), np.sum(nrm[lb] * c[lb], -1)], axis=-1)
-    Ni = np.linalg.inv(N)
-    x = np.einsum("...ij,...j->...i", Ni, rhs)
-    var = []
-    for li in (la, lb):
-        k = np.maximum(n[li], 1.0)
-        sig2 = np.maximum(sigma[li], floor) ** 2 * k / np.maximum(k - 2.0, 1.0)  # 2 parameters
-        t = np.sum((x - c[li]) * d[li], axis=-1)
-        var.append(sig2 * (1.0 / k + t * t / np.maximum(S[li], 1e-12)))
-    cov = np.einsum("...ik,...k,...jk->...ij", Ni, np.stack(var, axis=-1), Ni)
-    x[bad] = np.nan
-    cov[bad] = np.nan
-    return x, cov
+    la, lb = np.asarray(la), np.asarray(lb)
+    shape = np.broadcast_shapes(la.shape, lb.shape)
+    c, d, nrm, sigma, n, S = (np.ascontiguousarray(v, np.float64) for v in fits)
+    x, cov = line_corners(c, d, nrm, sigma, n, S,
+                          np.broadcast_to(la, shape).astype(np.int64).ravel(),  # writable:
+                          np.broadcast_to(lb, shape).astype(np.int64).ravel(),  # one signature
+                          float(floor))
+    return x.reshape(shape + (2,)), cov.reshape(shape + (2, 2))
 
 
 def _contrast(tv: _TopView, marker) -> np.ndarray:
@@ -376,10 +342,13 @@ def _contrast(tv: _TopView, marker) -> np.ndarray:
 def _rect_contrast(tv: _TopView, xl: np.ndarray, xr: np.ndarray, zn: np.ndarray,
                    zf: np.ndarray) -> np.ndarray:
     """:func:`_contrast` of the rectangles ``[xl, xr] x [zn, zf]`` (m in R, any shape)."""
-    valid = tv.valid.astype(np.float64)
-    S_img = cv2.integral(np.where(tv.valid, tv.image, 0.0).astype(np.float64))
-    S_n = cv2.integral(valid)
     hh, ww = tv.image.shape
+    all_valid = bool(tv.valid.all())
+    if all_valid:
+        S_img = cv2.integral(tv.image, sdepth=cv2.CV_64F)
+    else:
+        S_img = cv2.integral(np.where(tv.valid, tv.image, 0.0).astype(np.float64))
+        S_n = cv2.integral(tv.valid.astype(np.float64))
     W, L = xr - xl, zf - zn
     # inside, left, right, near and far strips: (5, B) rectangles in R
     x0 = np.stack([xl + 0.25 * W, xl - 0.35 * W, xr + 0.1 * W, xl + 0.2 * W, xl + 0.2 * W])
@@ -396,11 +365,100 @@ def _rect_contrast(tv: _TopView, xl: np.ndarray, xr: np.ndarray, zn: np.ndarray,
     def rect(S: np.ndarray) -> np.ndarray:
         return S[i1 + 1, j1 + 1] - S[i0, j1 + 1] - S[i1 + 1, j0] + S[i0, j0]
 
-    cnt = np.where(empty, 0.0, np.rint(rect(S_n)))
+    if all_valid:  # the pixel count of a box is its area
+        cnt = np.where(empty, 0.0, (i1 - i0 + 1.0) * (j1 - j0 + 1.0))
+    else:
+        cnt = np.where(empty, 0.0, np.rint(rect(S_n)))
     mean = rect(S_img) / np.maximum(cnt, 1.0)
     outside = np.max(np.where(cnt[1:] > 0, mean[1:], -np.inf), axis=0)
     ok = (cnt[0] > 0) & np.isfinite(outside)
     return np.where(ok, mean[0] - np.where(ok, outside, 0.0), -np.inf)
+
+
+def _round_top_view(gray: np.ndarray, camera: Camera, marker, H: np.ndarray, o: RefineOptions):
+    """The top view of one refinement round under ``H`` and its two smoothed copies:
+    ``(tv, along_z, along_x, px_x, px_z)``, ``along_z`` smoothed (1-2-1) along ``z_R`` for the
+    sides along the runway, ``along_x`` along ``x_R`` for the near and far sides; ``px_x``,
+    ``px_z`` image px per metre at the marker centre."""
+    bars = marker.bars
+    wmin = min(b.width_m for b in bars)
+    lmin = min(b.length_m for b in bars)
+    x_lo = bars[0].x_left_m - o.margin_frac * wmin
+    x_hi = bars[-1].x_right_m + o.margin_frac * wmin
+    z_lo = -o.margin_frac_z * lmin
+    z_hi = marker.far_z_m + o.margin_frac_z * lmin
+    # image px per metre at the marker centre, along x_R and z_R
+    xc, zc = 0.5 * (x_lo + x_hi), 0.5 * marker.far_z_m
+    e = 0.5
+    pts = _to_image(H, np.array([xc - e, xc + e, xc, xc]), np.array([zc, zc, zc - e, zc + e]))
+    px_x = np.linalg.norm(pts[1] - pts[0]) / (2 * e)
+    px_z = np.linalg.norm(pts[3] - pts[2]) / (2 * e)
+    sx = float(np.clip(o.oversample * px_x, o.min_px_per_m, o.max_px_per_m))
+    sz = float(np.clip(o.oversample * px_z, o.min_px_per_m, o.max_px_per_m))
+    sx = min(sx, o.max_side_px / (x_hi - x_lo))
+    sz = min(sz, o.max_side_px / (z_hi - z_lo))
+    # the margins must hold the search and centroid windows of the outer sides
+    mx = (o.search_frac * wmin + o.moment_px / px_x) + 3.0 / sx
+    mz = (o.search_frac_z * lmin + o.moment_px / px_z) + 3.0 / sz
+    tv = top_view(gray, camera, H, (min(x_lo, bars[0].x_left_m - mx),
+                                    max(x_hi, bars[-1].x_right_m + mx)),
+                  (min(z_lo, -mz), max(z_hi, marker.far_z_m + mz)), (sx, sz))
+    k121 = np.array([0.25, 0.5, 0.25], np.float32)
+    along_z = cv2.sepFilter2D(tv.image, -1, np.ones(1, np.float32), k121,
+                              borderType=cv2.BORDER_REPLICATE)  # smoothed along the rows' z
+    along_x = cv2.sepFilter2D(tv.image, -1, k121, np.ones(1, np.float32),
+                              borderType=cv2.BORDER_REPLICATE)
+    return tv, along_z, along_x, px_x, px_z
+
+
+def _side_table(marker, tv: _TopView, px_x: float, px_z: float, o: RefineOptions):
+    """The sides of every marker bar to search in the top view ``tv``, as the arrays of
+    :func:`vision.kernels.edge_points`: ``(side_index, across, line_lo, line_hi, start, n_pos,
+    moment, sign)``, one entry per side (bar * 4 + 0 left, 1 right, 2 near, 3 far) whose lines
+    and window fit in the top view.
+
+    The lines crossing a side are the top-view rows (left / right) or columns (near / far)
+    within the side, away from the corners by ``corner_frac`` of its length; the window is
+    ``+-search_frac`` of the bar width (``search_frac_z`` of its length) around the side plus
+    the centroid half window ``moment_px`` (image px, at most a third of the bar's top-view
+    size) and one sample; ``px_x``, ``px_z`` are image px per metre at the marker centre.
+    """
+    bars = marker.bars
+    xl = np.array([b.x_left_m for b in bars])
+    xr = np.array([b.x_right_m for b in bars])
+    zn = np.array([b.z_near_m for b in bars])
+    zf = np.array([b.z_far_m for b in bars])
+    sx, sz = tv.sx, tv.sz
+    n_rows, n_cols = tv.image.shape
+    L, W = zf - zn, xr - xl
+    r_lo = np.maximum(np.ceil((zn + o.corner_frac * L - tv.z0_m) * sz), 0)
+    r_hi = np.minimum(np.floor((zf - o.corner_frac * L - tv.z0_m) * sz), n_rows - 1)
+    c_lo = np.maximum(np.ceil((xl + o.corner_frac * W - tv.x0_m) * sx), 0)
+    c_hi = np.minimum(np.floor((xr - o.corner_frac * W - tv.x0_m) * sx), n_cols - 1)
+    hx = np.maximum(2, np.rint(o.search_frac * W * sx))
+    hz = np.maximum(2, np.rint(o.search_frac_z * L * sz))
+    mx = np.maximum(1, np.minimum(np.rint(o.moment_px * sx / px_x), np.floor(W * sx / 3)))
+    mz = np.maximum(1, np.minimum(np.rint(o.moment_px * sz / px_z), np.floor(L * sz / 3)))
+    # (B, 4): sides left, right, near, far
+    pos = np.stack([xl, xr, zn, zf], axis=1)
+    across = np.broadcast_to(np.array([True, True, False, False]), pos.shape)
+    origin = np.where(across, tv.x0_m, tv.z0_m)
+    scale = np.where(across, sx, sz)
+    half = np.where(across, hx[:, None], hz[:, None])
+    m = np.where(across, mx[:, None], mz[:, None])
+    lo = np.where(across, r_lo[:, None], c_lo[:, None])
+    hi = np.where(across, r_hi[:, None], c_hi[:, None])
+    n_len = np.where(across, n_cols, n_rows)
+    centre = np.rint((pos - origin) * scale)
+    p0 = np.maximum(0, centre - half - m - 1)
+    p1 = np.minimum(n_len, centre + half + m + 2)
+    use = (hi >= lo) & (p1 - p0 >= 2 * m + 4)
+    index = 4 * np.arange(len(bars))[:, None] + np.arange(4)[None, :]
+    sign = np.broadcast_to(np.array([1.0, -1.0, 1.0, -1.0]), pos.shape)
+    i64 = np.int64
+    return (index[use].astype(i64), np.ascontiguousarray(across[use]), lo[use].astype(i64),
+            hi[use].astype(i64), p0[use].astype(i64), (p1 - p0)[use].astype(i64),
+            m[use].astype(i64), np.ascontiguousarray(sign[use]))
 
 
 def refine_corners(gray: np.ndarray, camera: Camera, marker, H_RtoU: np.ndarray,
@@ -411,14 +469,7 @@ def refine_corners(gray: np.ndarray, camera: Camera, marker, H_RtoU: np.ndarray,
         PoseError: if no bar could be refined (so no homography).
     """
     o = options
-    bars = marker.bars
-    B = len(bars)
-    wmin = min(b.width_m for b in bars)
-    lmin = min(b.length_m for b in bars)
-    x_lo = bars[0].x_left_m - o.margin_frac * wmin
-    x_hi = bars[-1].x_right_m + o.margin_frac * wmin
-    z_lo = -o.margin_frac_z * lmin
-    z_hi = marker.far_z_m + o.margin_frac_z * lmin
+    B = len(marker.bars)
     H = H_RtoU
     corners = np.full((B, 4, 2), np.nan)
     cov = np.full((B, 4, 2, 2), np.nan)
@@ -431,60 +482,14 @@ def refine_corners(gray: np.ndarray, camera: Camera, marker, H_RtoU: np.ndarray,
         # the earlier rounds (which place the top view and decide which bars are confirmed)
         # keep the plain centroid
         floor = o.weight_floor_frac if it == int(o.iterations) - 1 else 0.0
-        # image px per metre at the marker centre, along x_R and z_R
-        xc, zc = 0.5 * (x_lo + x_hi), 0.5 * marker.far_z_m
-        e = 0.5
-        pts = _to_image(H, np.array([xc - e, xc + e, xc, xc]), np.array([zc, zc, zc - e, zc + e]))
-        px_x = np.linalg.norm(pts[1] - pts[0]) / (2 * e)
-        px_z = np.linalg.norm(pts[3] - pts[2]) / (2 * e)
-        sx = float(np.clip(o.oversample * px_x, o.min_px_per_m, o.max_px_per_m))
-        sz = float(np.clip(o.oversample * px_z, o.min_px_per_m, o.max_px_per_m))
-        sx = min(sx, o.max_side_px / (x_hi - x_lo))
-        sz = min(sz, o.max_side_px / (z_hi - z_lo))
-        # the margins must hold the search and centroid windows of the outer sides
-        mx = (o.search_frac * wmin + o.moment_px / px_x) + 3.0 / sx
-        mz = (o.search_frac_z * lmin + o.moment_px / px_z) + 3.0 / sz
-        tv = top_view(gray, camera, H, (min(x_lo, bars[0].x_left_m - mx),
-                                        max(x_hi, bars[-1].x_right_m + mx)),
-                      (min(z_lo, -mz), max(z_hi, marker.far_z_m + mz)), (sx, sz))
-        k121 = np.array([0.25, 0.5, 0.25], np.float32)
-        along_z = cv2.sepFilter2D(tv.image, -1, np.ones(1, np.float32), k121,
-                                  borderType=cv2.BORDER_REPLICATE)  # smoothed along the rows' z
-        along_x = cv2.sepFilter2D(tv.image, -1, k121, np.ones(1, np.float32),
-                                  borderType=cv2.BORDER_REPLICATE)
-        n_rows, n_cols = tv.image.shape
-        col_sides: list[_Side] = []
-        row_sides: list[_Side] = []
-        for bi, bar in enumerate(bars):
-            L = bar.z_far_m - bar.z_near_m
-            W = bar.x_right_m - bar.x_left_m
-            rows = np.arange(int(np.ceil((bar.z_near_m + o.corner_frac * L - tv.z0_m) * sz)),
-                             int(np.floor((bar.z_far_m - o.corner_frac * L - tv.z0_m) * sz)) + 1)
-            cols = np.arange(int(np.ceil((bar.x_left_m + o.corner_frac * W - tv.x0_m) * sx)),
-                             int(np.floor((bar.x_right_m - o.corner_frac * W - tv.x0_m) * sx)) + 1)
-            rows = rows[(rows >= 0) & (rows < n_rows)]
-            cols = cols[(cols >= 0) & (cols < n_cols)]
-            hx = max(2, int(round(o.search_frac * W * sx)))
-            hz = max(2, int(round(o.search_frac_z * L * sz)))
-            mh_x = max(1, min(int(round(o.moment_px * sx / px_x)), int(W * sx / 3)))
-            mh_z = max(1, min(int(round(o.moment_px * sz / px_z)), int(L * sz / 3)))
-            for si, (sign, x_or_z, across, half, m, lines, n_len, origin, scale) in enumerate((
-                    (+1.0, bar.x_left_m, True, hx, mh_x, rows, n_cols, tv.x0_m, sx),   # left
-                    (-1.0, bar.x_right_m, True, hx, mh_x, rows, n_cols, tv.x0_m, sx),  # right
-                    (+1.0, bar.z_near_m, False, hz, mh_z, cols, n_rows, tv.z0_m, sz),  # near
-                    (-1.0, bar.z_far_m, False, hz, mh_z, cols, n_rows, tv.z0_m, sz))):  # far
-                centre = int(round((x_or_z - origin) * scale))
-                p0 = max(0, centre - half - m - 1)
-                p1 = min(n_len, centre + half + m + 2)
-                if lines.size == 0 or p1 - p0 < 2 * m + 4:
-                    continue
-                (col_sides if across else row_sides).append(
-                    _Side(4 * bi + si, lines, p0, p1 - p0, m, across, sign))
-        uv_c, side_c = _edge_points(tv, along_z, H, col_sides, o.min_strength, sx / px_x)
-        uv_r, side_r = _edge_points(tv, along_x, H, row_sides, o.min_strength, sz / px_z,
-                                    floor)
-        uv = np.concatenate([uv_c, uv_r])
-        side = np.concatenate([side_c, side_r])
+        tv, along_z, along_x, px_x, px_z = _round_top_view(gray, camera, marker, H, o)
+        # every side of every bar in one compiled pass (vision.kernels; _edge_points is the
+        # numpy reference of the same search)
+        tab = _side_table(marker, tv, px_x, px_z, o)
+        uv, side = edge_points(
+            along_z, along_x, tv.valid, np.ascontiguousarray(H, np.float64), tv.x0_m, tv.z0_m,
+            tv.sx, tv.sz, *tab, np.where(tab[1], tv.sx / px_x, tv.sz / px_z),
+            np.where(tab[1], 0.0, floor), float(o.min_strength))
         fits = _fit_lines(uv, side, 4 * B, int(o.min_points))
         bar_ok = np.all(fits[4].reshape(B, 4) > 0, axis=1)
         bar_ok &= _contrast(tv, marker) >= o.min_contrast

@@ -159,8 +159,12 @@ def _one_edge(gray: np.ndarray, camera: Camera, H: np.ndarray, x_m: float, sign:
     q = P[good] + off[good, None] * d[good]
     for _ in range(3):
         c = q.mean(axis=0)
-        _, _, Vt = np.linalg.svd(q - c, full_matrices=False)
-        res = (q - c) @ Vt[1]
+        e = q - c
+        # principal axis of the 2 x 2 scatter matrix (closed form, as an SVD of e would give)
+        ang = 0.5 * np.arctan2(2.0 * float(e[:, 0] @ e[:, 1]),
+                               float(e[:, 0] @ e[:, 0]) - float(e[:, 1] @ e[:, 1]))
+        u = np.array([np.cos(ang), np.sin(ang)])
+        res = e @ np.array([-u[1], u[0]])
         sigma = float(np.sqrt(np.mean(res**2)))
         keep = np.abs(res) <= max(3.0 * sigma, 0.3)
         if keep.all() or keep.sum() < o.min_points:
@@ -168,7 +172,6 @@ def _one_edge(gray: np.ndarray, camera: Camera, H: np.ndarray, x_m: float, sign:
         q = q[keep]
     # the segment: the fitted line at the predicted near and far ends
     ends = _h(H, np.array([[x_m, z0], [x_m, z1]]))
-    u = Vt[0]
     seg = c + ((ends - c) @ u)[:, None] * u[None, :]
     return SideLine(True, "", seg, sigma, int(len(q)))
 
