@@ -34,7 +34,9 @@ API (also used by ``runwaynav live --video`` and ``runwaynav vision-sensor``)::
             filt.push(record)
         print(worker.stats())                           # captured, processed, skipped, latency
 
-or use ``get_items`` for ``(monotonic ns when produced, record)`` pairs, or pass ``on_record``
+``stats().timings`` says where each fix's time went (:class:`FixTiming`: the wait for the
+detector, its wall and CPU time, the hand-off; ``docs/live.md``, "latency budget"). Or use
+``get_items`` for ``(monotonic ns when produced, record)`` pairs, or pass ``on_record``
 to be called (from the worker's threads) as soon as each record exists. ``options.clock``
 (a ``datasets.video.ClockMap``) puts the frame times on the consumer's timeline — for a live
 camera (host monotonic clock) next to an autopilot's IMU (its boot clock) the offset between
@@ -65,6 +67,12 @@ from datasets.records import CameraExposure, Record, VisionFix
 from datasets.video import ClockMap, FrameSource, LiveSource, VideoFrame
 
 log = logging.getLogger("runwaynav.camera")
+
+#: how long the detector process may take on a frame before it counts as dead, s
+DETECT_TIMEOUT_S = 30.0
+#: ... and on the warm-up, which may compile the detector's kernels (a stale numba cache: 14 s
+#: of CPU measured at load 12 on 2 cores, 30 s of wall time)
+WARM_UP_TIMEOUT_S = 300.0
 
 
 class HandOff(enum.Enum):
@@ -106,6 +114,13 @@ class WorkerOptions:
             hand-off waits are not the camera's: each exposure is announced at its capture
             (``arrival_t_ns = t_ns``) and each fix arrives this long after it; the records are
             then the same on every run. The statistics' latencies stay measured.
+        warm_up: run the detector once in :meth:`CameraWorker.start_detector`, before the
+            first frame (default True): its first call loads code and compiled kernels (the
+            numba cache of ``vision.kernels``: 0.4-2.5 s measured on a first frame with a
+            marker; 30-44 s in a fresh process whose cache is stale, which compiles them),
+            which would otherwise be the first fix's latency and skip the frames behind it.
+            On the image given to ``start_detector``, else a black frame of the detector's
+            camera size (which warms less: no marker, the late stages do not run).
     """
 
     camera_name: str = "cam0"
@@ -120,6 +135,7 @@ class WorkerOptions:
     max_frames: int | None = None
     first_frame_id: int = 0
     fix_latency_ms: float | None = None
+    warm_up: bool = True
 
     def __post_init__(self) -> None:
         if not isinstance(self.camera_name, str) or not self.camera_name:
@@ -166,6 +182,9 @@ class WorkerStats:
         late_ms_max: how far the pacing fell behind a file's frame times at worst, ms.
         finished: the source is exhausted and every taken frame is processed.
         error: the source's error, if it stopped on one.
+        timings: :class:`FixTiming` of each fix (the last ``latency_window``).
+        warm_up_ms: wall time of the detector's warm-up run (:meth:`CameraWorker.start_detector`),
+            NaN when none ran.
     """
 
     captured: int
@@ -180,6 +199,14 @@ class WorkerStats:
     late_ms_max: float
     finished: bool
     error: str | None
+    timings: tuple[FixTiming, ...] = ()
+    warm_up_ms: float = float("nan")
+
+    def stage_percentile_ms(self, stage: str, q: float) -> float:
+        """Percentile ``q`` of one stage of :meth:`FixTiming.stages_ms` over the fixes; NaN
+        when there is none."""
+        values = [t.stages_ms()[stage] for t in self.timings]
+        return float(np.percentile(values, q)) if values else float("nan")
 
     def percentile_ms(self, q: float, which: str = "latency") -> float:
         """Percentile ``q`` (0..100) of ``latency_ms``, ``detect_ms`` or ``detect_cpu_ms``
@@ -201,7 +228,42 @@ class WorkerStats:
             "detect_cpu_ms_p50": self.percentile_ms(50, "detect_cpu"),
             "detect_cpu_ms_p99": self.percentile_ms(99, "detect_cpu"),
             "late_ms_max": self.late_ms_max, "finished": self.finished, "error": self.error,
+            "stages_ms": {stage: {"p50": self.stage_percentile_ms(stage, 50),
+                                  "p99": self.stage_percentile_ms(stage, 99)}
+                          for stage in ("wait", "detect", "detect_cpu", "emit")},
+            "warm_up_ms": self.warm_up_ms,
         }
+
+
+@dataclass(frozen=True)
+class FixTiming:
+    """Where the time of one fix went, ``time.monotonic_ns()`` of the host (the stages of the
+    latency budget, ``docs/live.md``).
+
+    Attributes:
+        frame_id: the fix's ``frame_id``.
+        capture_ns: the frame's capture (as for the fix's latency).
+        start_ns: the detector took the frame (``start - capture``: the wait in the hand-off
+            slot, a previous frame still being detected, or the detector thread waiting for a
+            CPU / the interpreter).
+        done_ns: the detector returned (``done - start``: its wall time).
+        emitted_ns: the fix was handed to the consumer (queue or ``on_record``).
+        cpu_ns: the detector's CPU time on the frame (its thread, or the child process's).
+    """
+
+    frame_id: int
+    capture_ns: int
+    start_ns: int
+    done_ns: int
+    emitted_ns: int
+    cpu_ns: int
+
+    def stages_ms(self) -> dict[str, float]:
+        """``wait``, ``detect`` (wall), ``detect_cpu``, ``emit``, ``capture_to_fix`` in ms."""
+        return {"wait": (self.start_ns - self.capture_ns) / 1e6,
+                "detect": (self.done_ns - self.start_ns) / 1e6, "detect_cpu": self.cpu_ns / 1e6,
+                "emit": (self.emitted_ns - self.done_ns) / 1e6,
+                "capture_to_fix": (self.emitted_ns - self.capture_ns) / 1e6}
 
 
 @dataclass
@@ -234,7 +296,7 @@ class _ProcessDetector:
         self._buf = np.ndarray(self._shape, np.uint8, self._shm.buf)
         self.last_cpu_ns = 0  # CPU time of the last detect() in the child
 
-    def detect(self, image: np.ndarray) -> Any:
+    def detect(self, image: np.ndarray, timeout_s: float = DETECT_TIMEOUT_S) -> Any:
         from vision.detector import Detection
         from vision.image import ImageError, to_gray_u8
 
@@ -247,8 +309,8 @@ class _ProcessDetector:
                                       f"camera is {self._shape[1]} x {self._shape[0]} px", 0)
         self._buf[...] = gray
         self._conn.send("frame")
-        if not self._conn.poll(30.0):
-            raise RunwaynavError("the detector process did not answer within 30 s")
+        if not self._conn.poll(timeout_s):
+            raise RunwaynavError(f"the detector process did not answer within {timeout_s:g} s")
         det, self.last_cpu_ns = self._conn.recv()
         return det
 
@@ -331,6 +393,10 @@ class CameraWorker:
         self._detect_ms: deque[float] = deque(maxlen=options.latency_window)
         self._detect_cpu_ms: deque[float] = deque(maxlen=options.latency_window)
         self._late_ms_max = 0.0
+        self._timings: deque[FixTiming] = deque(maxlen=options.latency_window)
+        self._warm_up_ms = float("nan")
+        self._warmed = False
+        self._detecting = False
         self._threads: list[threading.Thread] = []
         self._proc: _ProcessDetector | None = None
         self._started = False
@@ -338,12 +404,32 @@ class CameraWorker:
         self._paced_speed = float(options.speed) if paced else 1.0
 
     # --- life cycle ------------------------------------------------------------------------
-    def start_detector(self) -> None:
-        """Start the detector process now (PROCESS mode; nothing in THREAD mode), so that a
-        later :meth:`start` of the capture does not wait for it (``runwaynav live`` starts the
-        capture when the telemetry has begun, and must not stall then)."""
+    def start_detector(self, warm_image: np.ndarray | None = None) -> None:
+        """Start the detector process now (PROCESS mode) and warm the detector up
+        (``options.warm_up``: one detection on ``warm_image``, e.g. the source's first frame,
+        else on a black frame), so that a later :meth:`start` of the capture does not wait for
+        either (``runwaynav live`` starts the capture when the telemetry has begun, and must
+        not stall then). Called by :meth:`start` if not before; once is enough."""
         if self.options.mode is WorkerMode.PROCESS and self._proc is None:
             self._proc = _ProcessDetector(self._detector)
+        if self._warmed or not self.options.warm_up:
+            return
+        self._warmed = True
+        image = warm_image
+        if image is None:
+            cam = getattr(getattr(self._detector, "camera", None), "intrinsics", None)
+            if cam is None:
+                return  # not a MarkerDetector: nothing known to warm it up with
+            image = np.zeros((int(cam.height_px), int(cam.width_px)), np.uint8)
+        t0 = time.monotonic_ns()
+        if self._proc is not None:  # a process that does not answer is dead: say so now
+            self._proc.detect(image, timeout_s=WARM_UP_TIMEOUT_S)
+        else:
+            try:
+                self._detector.detect(image)
+            except Exception:  # the real frames will say what is wrong
+                log.exception("camera detector warm-up failed")
+        self._warm_up_ms = (time.monotonic_ns() - t0) / 1e6
 
     def start(self) -> "CameraWorker":
         """Start the detector (process first, so no frame waits for its start) and the capture."""
@@ -385,6 +471,17 @@ class CameraWorker:
         """Wait until :attr:`finished`; returns it."""
         return self._finished.wait(timeout_s)
 
+    @property
+    def has_records(self) -> bool:
+        """Records are waiting for :meth:`get` (a cheap check, no lock: a consumer busy with
+        other work looks before each piece of it, so that a fix never waits behind a batch)."""
+        return bool(self._queue)
+
+    @property
+    def detecting(self) -> bool:
+        """The detector is working on a frame (a fix may come any moment)."""
+        return self._detecting
+
     # --- consumer side -----------------------------------------------------------------------
     def get(self, timeout_s: float = 0.0) -> list[Record]:
         """Records produced since the last call, in order; waits up to ``timeout_s`` for one.
@@ -415,14 +512,16 @@ class CameraWorker:
                                c["dropped"], dict(self._reasons), tuple(self._latency_ms),
                                tuple(self._detect_ms), tuple(self._detect_cpu_ms),
                                self._late_ms_max, self._finished.is_set(),
-                               None if self._error is None else str(self._error))
+                               None if self._error is None else str(self._error),
+                               tuple(self._timings), self._warm_up_ms)
 
     # --- worker threads ----------------------------------------------------------------------
-    def _emit(self, record: Record) -> None:
+    def _emit(self, record: Record) -> int:
+        """Hand ``record`` over; returns the ``time.monotonic_ns()`` it was handed over at."""
+        now = time.monotonic_ns()
         if self._on_record is not None:
             self._on_record(record)
-            return
-        now = time.monotonic_ns()
+            return now
         with self._out_cv:
             if len(self._queue) >= self.options.queue_size:
                 self._queue.popleft()
@@ -430,6 +529,7 @@ class CameraWorker:
                     self._counts["dropped"] += 1
             self._queue.append((now, record))
             self._out_cv.notify_all()
+        return now
 
     def _on_timeline(self, wall_ns: int) -> int:
         """A wall-clock duration on the frames' timeline (a file played at ``speed``)."""
@@ -498,6 +598,7 @@ class CameraWorker:
                     self._slot_cv.wait_for(lambda: self._slot is not None or self._capture_done
                                            or self._stop.is_set())
                     slot, self._slot = self._slot, None
+                    self._detecting = slot is not None
                     self._slot_cv.notify_all()
                 if slot is None:
                     return
@@ -542,7 +643,12 @@ class CameraWorker:
                         self._counts["detected"] += 1
                         self._latency_ms.append((done - slot.capture_mono_ns) / 1e6)
                 if fix is not None:
-                    self._emit(fix)
+                    emitted = self._emit(fix)
+                    timing = FixTiming(int(fix.frame_id), slot.capture_mono_ns, t0, done,
+                                       emitted, int(cpu_ns))
+                    with self._lock:
+                        self._timings.append(timing)
+                self._detecting = False  # after the hand-off: has_records or detecting holds
         finally:
             self._finished.set()
             with self._out_cv:

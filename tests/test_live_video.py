@@ -278,3 +278,87 @@ def test_trigger_clock_survives_a_dropped_frame_and_a_lost_trigger():
     p = cam.pairing
     assert p.pairs_used == 28 and p.frames_without_trigger == 1 and p.triggers_without_frame == 1
     assert cam.triggers == 29 and cam._first_seq == 100
+
+
+# --- the latency budget (issue 9): warm-up, per-fix stages, the summary's breakdown -------------
+class _Counting:
+    """The real detector, with the time and image of each call noted."""
+
+    def __init__(self, detector):
+        self.inner, self.camera = detector, detector.camera
+        self.calls = []  # (time.monotonic_ns() at the call, image)
+
+    def detect(self, image):
+        self.calls.append((time.monotonic_ns(), np.asarray(image)))
+        return self.inner.detect(image)
+
+
+def test_the_detector_is_warmed_up_before_the_first_frame_and_each_fix_has_its_stages(approach):
+    import cv2
+
+    from datasets.camera import load_camera
+    from datasets.runway import load_runway
+    from datasets.video import ImageFolderSource
+    from runwaynav.camera_worker import CameraWorker, HandOff, WorkerOptions
+    from vision import MarkerDetector
+
+    camera = load_camera(approach["camera"])
+    det = MarkerDetector(camera, load_runway("septfonds").marker)
+    first = sorted(approach["folder"].glob("*.jpg"))[0]
+    warm = cv2.imread(str(first), cv2.IMREAD_GRAYSCALE)
+    opts = WorkerOptions(camera_name=camera.name, handoff=HandOff.BLOCK, realtime=False,
+                         max_frames=4)
+    # warm-up on the given frame, before any capture, not counted as a processed frame
+    counting = _Counting(det)
+    w = CameraWorker(ImageFolderSource(approach["folder"]), counting, opts)
+    w.start_detector(warm)
+    assert len(counting.calls) == 1 and counting.calls[0][1] is warm
+    with w:
+        assert w.wait(120.0)
+        w.get()
+        s = w.stats()
+    assert s.processed == 4 and len(counting.calls) == 5 and s.warm_up_ms > 0
+    assert s.detected >= 2 and len(s.timings) == s.detected
+    for t in s.timings:
+        assert counting.calls[0][0] < t.capture_ns <= t.start_ns <= t.done_ns <= t.emitted_ns
+        st = t.stages_ms()
+        assert st["wait"] + st["detect"] + st["emit"] == pytest.approx(st["capture_to_fix"])
+        assert 0 < st["detect_cpu"] <= st["detect"] + 1.0  # the detector thread's own CPU
+    summary = s.summary()["stages_ms"]
+    assert set(summary) == {"wait", "detect", "detect_cpu", "emit"}
+    assert summary["detect"]["p50"] == pytest.approx(
+        float(np.percentile([t.stages_ms()["detect"] for t in s.timings], 50)))
+    # without an image: a black frame of the detector's camera size; warm_up=False: none
+    counting = _Counting(det)
+    w = CameraWorker(ImageFolderSource(approach["folder"]), counting, opts)
+    w.start_detector()
+    shape = (int(camera.intrinsics.height_px), int(camera.intrinsics.width_px))
+    assert counting.calls[0][1].shape == shape and not counting.calls[0][1].any()
+    w.close()
+    counting = _Counting(det)
+    with CameraWorker(ImageFolderSource(approach["folder"]), counting,
+                      replace(opts, warm_up=False, max_frames=2)) as w:
+        assert w.wait(120.0)
+        assert len(counting.calls) == w.stats().processed == 2
+        assert np.isnan(w.stats().warm_up_ms)
+
+
+def test_the_summary_breaks_the_camera_latency_down(approach, tmp_path):
+    """Thread mode (the interpreter shared with the filter): the worker's stages, the warm-up
+    and the part after the detector are in the summary, and add up with the end-to-end figure."""
+    s, _ = _live_session(tmp_path, approach["plain"], "--video", str(approach["folder"]),
+                         "--camera", approach["camera"], "--video-offset-ms", str(TRUE_OFFSET_MS))
+    cam = s["camera"]
+    _print_camera("fixed, thread", s)
+    print(f"  stages {cam['stages_ms']}, warm-up {cam['warm_up_ms']} ms")
+    assert cam["warm_up_ms"] is not None and cam["warm_up_ms"] > 0  # on the file's first frame
+    st = cam["stages_ms"]
+    assert set(st) == {"wait", "detect", "detect_cpu", "emit"}
+    assert 0 <= st["wait"]["p50"] and 0 < st["detect_cpu"]["p50"] <= st["detect"]["p50"] + 1.0
+    fused = s["outputs"].get("vision fused", 0)
+    assert fused >= 0.7 * cam["detected"] > 0
+    after, e2e = cam["latency_fix_to_fused_ms"], cam["latency_capture_to_fused_ms"]
+    assert after["count"] == e2e["count"] == fused
+    # capture -> fused is capture -> fix plus the part after the detector (1 % bins)
+    assert e2e["median"] >= 0.98 * after["median"]
+    assert e2e["max"] >= cam["latency_capture_to_fix_ms"]["p50"] * 0.98

@@ -29,16 +29,17 @@ without IMU restarts the filter (a ``live_restart`` event; ODOMETRY ``reset_coun
 A camera (``--video SOURCE --camera NAME|FILE [--marker NAME|FILE] --runway ...``): the
 frames go through a :class:`runwaynav.camera_worker.CameraWorker` (latest-frame-wins: frames
 the detector could not take are skipped and counted); each exposure is pushed when captured and
-each fix when ready, merged with the link's records in the order they were produced, both put
-on the autopilot's clock by :class:`LiveCamera` (``--video-offset-ms``, else CAMERA_TRIGGER
-pairs, else the host clock: ``--video-clock``). The filter's camera is ``--camera`` with the
+each fix when ready, ahead of the link's records waiting (a fix never waits behind a batch of
+them; the filter places it at its capture time), both put on the autopilot's clock by
+:class:`LiveCamera` (``--video-offset-ms``, else CAMERA_TRIGGER pairs, else the host clock:
+``--video-clock``). The filter's camera is ``--camera`` with the
 mount of its file's ``[extrinsics]``. The summary's ``camera`` entry has the counts, the clock
 (mode, offset, uncertainty) and the capture -> fix and capture -> fused latencies.
 """
 from __future__ import annotations
 
 import argparse
-import heapq
+import gc
 import json
 import math
 import signal
@@ -68,6 +69,13 @@ HELD_CAMERA_RECORDS = 500
 HOST_SCATTER_SAMPLES = 200
 #: vision fixes waiting for their fusion status (for the capture -> fused latency)
 WAITING_FIXES = 256
+#: while the detector works on a frame the main loop waits at most this long for the link, so
+#: that a fix waits at most this long when the link is quiet (else 5 ms; docs/live.md, budget)
+CAMERA_POLL_BUSY_S = 0.001
+# Python's thread switch interval stays at its 5 ms: 1 ms (sys.setswitchinterval) took the
+# wait behind the detector's interpreter off the fixes at load 15, but the link's receiver
+# thread fell behind (the host clock's scatter 28 / 106 ms -> 200 / 232 ms, two runs each;
+# docs/live.md, latency budget)
 
 
 def register(sub) -> None:
@@ -164,6 +172,7 @@ def _peeked(source: Any) -> Any:
             except StopIteration:
                 raise DatasetError(source.name, "no frame in the video source") from None
             self.first_t_src_ns = int(self._first.t_src_ns)
+            self.first_image = self._first.image
 
         def frames(self):  # type: ignore[no-untyped-def]
             first, self._first = self._first, None
@@ -215,6 +224,8 @@ class LiveCamera:
         source = open_video(args.video)
         self.device = isinstance(source, LiveSource)
         self.first_t_src_ns: int | None = None
+        #: the detector's warm-up image (a file's first frame; None: a black frame)
+        self.warm_image: Any = None
         if not self.device:
             try:
                 source = _peeked(source)
@@ -222,6 +233,8 @@ class LiveCamera:
                 source.close()
                 raise
             self.first_t_src_ns = source.first_t_src_ns
+            self.warm_image = source.first_image
+            source.first_image = None
         self.worker = CameraWorker(source, MarkerDetector(camera, marker), WorkerOptions(
             camera_name=camera.name, mode=WorkerMode(args.video_mode)))
         self.mode: str | None = None
@@ -310,6 +323,16 @@ class LiveCamera:
             self.pairing = p
 
     # --- worker side ------------------------------------------------------------------------
+    @property
+    def ready(self) -> bool:
+        """The worker has records for :meth:`take` (cheap: looked at before each link record)."""
+        return self.started and self.worker.has_records
+
+    @property
+    def busy(self) -> bool:
+        """A fix may come any moment (the detector is working on a frame)."""
+        return self.started and (self.worker.detecting or self.worker.has_records)
+
     def take(self) -> list[tuple[int, Any]]:
         """The worker's new records, mapped onto the autopilot's clock (``(produced ns,
         record)``), plus those held until the clock was known."""
@@ -424,6 +447,11 @@ class LiveCamera:
             "latency_capture_to_fix_ms": {k: _finite_or_none(st[f"latency_ms_{k}"])
                                           for k in ("p50", "p99", "max")},
             "detect_ms": {k: _finite_or_none(st[f"detect_ms_{k}"]) for k in ("p50", "p99")},
+            # the worker's stages of each fix (capture -> detector start, its wall and CPU
+            # time, done -> handed over); after the hand-off: latency_fix_to_fused_ms
+            "stages_ms": {k: {q: _finite_or_none(x) for q, x in v.items()}
+                          for k, v in st["stages_ms"].items()},
+            "warm_up_ms": _finite_or_none(st["warm_up_ms"]),
             "latency_capture_to_fused_ms": self.fused_latency.summary(),
             "latency_fix_to_fused_ms": self.ready_to_fused.summary(),
             "clock": clock, "triggers_received": self.triggers,
@@ -889,7 +917,14 @@ class LiveSession:
 
         self._open_output()
         if self.camera is not None:
-            self.camera.worker.start_detector()  # a process detector starts before the telemetry
+            # a process detector starts, and the detector is warmed up, before the telemetry
+            self.camera.worker.start_detector(self.camera.warm_image)
+            self.camera.warm_image = None
+            # what the detector loaded (numba, its kernels: +50,000 objects) stays for the
+            # session: out of the collector's full passes (at load 15 a full pass took 134 ms
+            # before the warm-up, 214-230 ms after it, holding the interpreter)
+            gc.collect()
+            gc.freeze()
         self.link.start()
         print(f"live: listening on {self.args.connection}", file=sys.stderr, flush=True)
         t_start = time.monotonic()
@@ -906,18 +941,25 @@ class LiveSession:
                 cam_items = cam.take() if cam is not None else []
                 if not items and not cam_items:  # idle: write what is kept back, then wait
                     self._flush()
-                    # a running camera's records are polled at least every 5 ms
-                    wait = 0.005 if cam is not None and cam.started else 0.02
+                    # a running camera's records are polled at least every 5 ms, every 1 ms
+                    # while the detector works on a frame
+                    wait = (0.02 if cam is None or not cam.started
+                            else CAMERA_POLL_BUSY_S if cam.busy else 0.005)
                     items = self.link.get_items(timeout_s=wait)
                     cam_items = cam.take() if cam is not None else []
                 limit = self._age_limit(items)
-                # link and camera records in the order they were produced (both lists are)
-                merged = heapq.merge(((t, False, it) for t, it in items),
-                                     ((t, True, it) for t, it in cam_items), key=lambda x: x[0])
-                for recv_ns, from_camera, item in merged:
-                    if from_camera:
-                        self._on_record(item, recv_ns, from_camera=True)
-                    elif isinstance(item, LinkEvent):
+                # the camera's records first (a fix is placed at its capture time whatever
+                # came before it), then the link's, and a camera record that comes while these
+                # are pushed goes before the rest of them: a fix waits behind one push at most,
+                # never behind a batch (docs/live.md, latency budget)
+                for recv_ns, item in cam_items:
+                    self._on_record(item, recv_ns, from_camera=True)
+                    self.sender.tick()
+                for recv_ns, item in items:
+                    if cam is not None and cam.ready:
+                        for t_cam, rec_cam in cam.take():
+                            self._on_record(rec_cam, t_cam, from_camera=True)
+                    if isinstance(item, LinkEvent):
                         self._on_event(item)
                     elif limit and self.filt is not None and time.monotonic_ns() - recv_ns > limit:
                         self.too_late += 1  # behind: the oldest go, the filter stays current
