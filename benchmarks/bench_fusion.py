@@ -7,7 +7,11 @@ baro 25 Hz, ILS 10 Hz, one camera at 10 Hz) is simulated once and replayed throu
 shared machine disturb less), the smoother update latency (median, p99: one update per
 ``update_period_s``), the current-state output time per IMU sample, and the window size and the
 process's resident memory at one third and at the end of the run (flat when the lag is fixed).
-Baseline in the same run: GTSAM preintegration of the same IMU samples alone.
+Baselines in the same run: GTSAM preintegration of the same IMU samples alone, and the EKF
+(``fusion.ekf``) on the same records (CPU ratio graph / EKF). The update time is the thread CPU
+time from the batch to the new estimate in the output predictor; the marginalisation of the
+nodes leaving the window (with the covariances they publish, and the newest node's marginal for
+the gates) follows it and is timed on its own.
 
 **Accuracy.** The built-in ``septfonds-gnss-loss`` (2 km to 50 m, GNSS lost 600 m before the
 threshold): per distance bin the 95th percentile of the altitude and lateral errors of the raw vision
@@ -75,7 +79,18 @@ def _speed() -> None:
         if k in (n // 3, n - 1):
             marks[k] = (_rss_mb(), len(f.timeline.nodes), len(f.timeline.imu))
     cpu = time.process_time() - cpu0  # less sensitive than wall time to the other jobs
-    # baseline: preintegration of the same samples, nothing else
+    # baselines in the same process: the EKF (fusion.ekf) on the same records, and GTSAM
+    # preintegration of the same samples, nothing else
+    ekf_cpu = None
+    try:
+        from fusion.ekf import EkfFilter, EkfOptions
+        ekf = EkfFilter(EkfOptions(), sc.runway, res.metadata, _cameras(sc))
+        c0 = time.process_time()
+        for r in res.records:
+            ekf.push(r)
+        ekf_cpu = time.process_time() - c0
+    except ImportError:
+        pass
     p = gtsam.PreintegrationParams.MakeSharedD(9.81)
     pim = gtsam.PreintegratedImuMeasurements(p, gtsam.imuBias.ConstantBias())
     t0 = time.perf_counter()
@@ -95,11 +110,21 @@ def _speed() -> None:
           f"(target <= 200 us)")
     uc = evaluation.latency_summary(getattr(f, "update_cpu_ms", []))
     if uc["median"] is not None:  # thread CPU time: not inflated by preemption
-        print(f"  update CPU time   median {uc['median']:.2f} ms, p99 {uc['p99']:.2f} ms")
+        print(f"  update CPU time   median {uc['median']:.2f} ms, p99 {uc['p99']:.2f} ms "
+              "(batch, ISAM2 update, new estimate in the output predictor)")
+    mc = evaluation.latency_summary(getattr(f, "marginalise_cpu_ms", []))
+    if mc["median"] is not None:  # after each update: nodes leaving the window
+        print(f"  marginalisation   CPU median {mc['median']:.2f} ms, p99 {mc['p99']:.2f} ms, "
+              f"total {sum(f.marginalise_cpu_ms) / 1e3:.2f} s (after each update: the nodes "
+              "leaving the window, once a second with their published covariances; the gates' "
+              "covariance of the newest node every covariance_period_s)")
     for k, (mb, nodes, buf) in marks.items():
         print(f"  at record {k:>6}: resident {mb:6.1f} MB, {nodes} nodes, {buf} IMU samples buffered")
     print(f"  baseline: GTSAM preintegration of the {len(imu)} samples alone {base:.3f} s "
           f"(replay/baseline = {wall / base:.0f}x)")
+    if ekf_cpu is not None:
+        print(f"  baseline: EKF (fusion.ekf) on the same records {ekf_cpu:.2f} s CPU "
+              f"({flown / ekf_cpu:.1f}x real time; graph/EKF CPU = {cpu / ekf_cpu:.2f})")
 
 
 def _vision_errors(res, sc):

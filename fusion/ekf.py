@@ -64,7 +64,7 @@ import bisect
 import functools
 import itertools
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Iterable, Mapping
 
 import gtsam
@@ -81,13 +81,14 @@ from datasets.records import (
 from datasets.runway import DDM_SATURATION, Runway
 from fusion.factors.baro import baro_altitude_above_origin_m, baro_model
 from fusion.factors.gnss import gnss_position_model, gnss_velocity_model
-from fusion.factors.ils import glideslope_model, localizer_model
+from fusion.factors.ils import IlsBeamMonitor, glideslope_model, localizer_model
 from fusion.factors.vision import (
     key_features_model, mount_pose, vision_pose_residual,
 )
 from fusion.noise import check_covariance
 from fusion.options import FusionOptions, SensorFusion, VisionCoupling
 from fusion.filter import GNSS_DEFAULT_ACCURACY, MAX_RANGE_M
+from fusion.imu_monitor import CONSEQUENCE_SPAN_NS, AidRejectionMonitor, ImuMonitor, bridge_noise
 from fusion.outputs import AidStatus, FilterEvent, Reason, Sensor, SmoothedState, StateEstimate
 
 __all__ = ["EkfOptions", "EkfState", "EkfFilter", "N_ERR", "gate_threshold"]
@@ -292,6 +293,14 @@ class EkfFilter:
             [fo.loc_sigma_ddm ** 2, fo.gs_sigma_ddm ** 2])
         self._gnss_bias_var: np.ndarray | None = None  # from the first GNSS fix
         self._last_final_cell = -(2 ** 62)  # grid cell of the last SmoothedState published
+        # IMU-fault monitoring (fusion.imu_monitor), as in NavigationFilter
+        self._imu_mon = ImuMonitor(fo.imu_monitor, noiseless=md.get("noise") == "false")
+        self._aid_mon = AidRejectionMonitor(fo.imu_monitor)
+        self._nominal_imu_noise = self.imu_noise
+        self._consequence_trips = 0
+        self._last_trip_ns = -(2 ** 62)
+        self._ils_mon = IlsBeamMonitor(fo.ils_stuck_samples, fo.ils_stuck_min_s, fo.ils_consistency_window,
+                                       fo.ils_consistency_tail, fo.ils_readmit_tail)
 
     # --- public --------------------------------------------------------------------------------
     @property
@@ -336,6 +345,7 @@ class EkfFilter:
         else:
             self._status(Sensor.OTHER, record, np.zeros(0), np.zeros((0, 0)), math.nan, False,
                          Reason.UNSUPPORTED, type(record).__name__)
+        self._watch_aids()
         return self._out
 
     def _note(self, message: str) -> None:
@@ -347,6 +357,7 @@ class EkfFilter:
             reason = Reason.IMU_DUPLICATE if s.t_ns == self._imu_t[-1] else Reason.TIME_BACKWARDS
             self._status(Sensor.IMU, s, np.zeros(0), np.zeros((0, 0)), math.nan, False, reason)
             return
+        s = self._imu_checked(s)
         self._imu.append(s)
         self._imu_t.append(s.t_ns)
         if self._state is None:
@@ -370,6 +381,88 @@ class EkfFilter:
         self._replay(len(self._cps) - 1)
         self._trim()
         self._out.append(self._estimate())
+
+    # --- IMU-fault monitoring (fusion.imu_monitor) ---------------------------------------------
+    def _imu_checked(self, s: ImuSample) -> ImuSample:
+        """The direct checks: a sensor declared faulty is bridged (zero rate / constant force,
+        inflated process noise; the raw sample counted ``imu_fault``), the samples since the
+        fault's onset are replaced by the bridge and the filter restarts from the next aids."""
+        mon = self._imu_mon
+        f, w = s.f_BinB_mps2, s.omega_BinB_radps
+        if not (np.all(np.isfinite(f)) and np.all(np.isfinite(w))):
+            return s
+        for ch in mon.check(s.t_ns, f, w):
+            if ch.faulty:
+                self.imu_noise = bridge_noise(self.imu_noise, self.options.fusion.imu_monitor, (ch.sensor,))
+                for i in range(len(self._imu) - 1, -1, -1):  # the samples since the onset
+                    if self._imu_t[i] < ch.onset_t_ns:
+                        break
+                    fb, wb = mon.bridge(self._imu[i].f_BinB_mps2, self._imu[i].omega_BinB_radps)
+                    self._imu[i] = replace(self._imu[i], f_BinB_mps2=fb, omega_BinB_radps=wb)
+                self._out.append(FilterEvent(s.t_ns, "imu_fault", f"{ch.sensor} {ch.check}: {ch.detail}; "
+                                 "bridged, noise inflated; restarting from the aids"))
+                self._restart()
+            else:
+                self.imu_noise = bridge_noise(self._nominal_imu_noise, self.options.fusion.imu_monitor,
+                                              mon.faulty_sensors())
+                self._out.append(FilterEvent(s.t_ns, "imu_recovered", f"{ch.sensor}: {ch.detail}"))
+        if not mon.faulty:
+            return s
+        self._status(Sensor.IMU, s, np.zeros(0), np.zeros((0, 0)), math.nan, False, Reason.IMU_FAULT,
+                     f"{', '.join(mon.faulty_sensors())} faulty: bridged")
+        fb, wb = mon.bridge(f, w)
+        return replace(s, f_BinB_mps2=fb, omega_BinB_radps=wb)
+
+    def _watch_aids(self) -> None:
+        """The consequence check (``fusion.imu_monitor.AidRejectionMonitor``) on this push's
+        aid statuses: the IMU is the suspect; restart; after ``consequence_limit`` trips the IMU
+        noise and bias priors are inflated."""
+        if self._state is None:
+            return
+        for o in list(self._out):
+            if not isinstance(o, AidStatus):
+                continue
+            trip = self._aid_mon.observe(o.sensor, o.t_ns, o.fused, o.reason)
+            if trip is None:
+                continue
+            if trip.t_ns - self._last_trip_ns > CONSEQUENCE_SPAN_NS:
+                self._consequence_trips = 0  # trips that far apart are not one fault
+            self._consequence_trips += 1
+            self._last_trip_ns = trip.t_ns
+            mo = self.options.fusion.imu_monitor
+            what = "the IMU is the suspect"
+            if mo.consequence_limit and self._consequence_trips >= mo.consequence_limit:
+                self.imu_noise = bridge_noise(self.imu_noise, mo, ("gyro", "accelerometer"), bias_priors=True)
+                what = f"IMU declared faulty after {self._consequence_trips} trips: noise inflated"
+            self._out.append(FilterEvent(trip.t_ns, "imu_suspect", f"{trip.detail}; {what}; "
+                                                                   "restarting from the aids"))
+            self._restart()
+            return
+
+    def _ils_checks(self, m: _Meas, nis: float, reason: Reason | None) -> Reason | None:
+        """The ILS beam checks of ``fusion.factors.ils.IlsBeamMonitor`` (stuck value, windowed
+        consistency) at a beam measurement's first evaluation; their state changes are events."""
+        beam = m.sensor.value
+        ddm = m.record.loc_ddm if m.sensor is Sensor.LOCALIZER else m.record.gs_ddm
+        stuck, change = self._ils_mon.stuck(beam, m.t_ns, float(ddm))
+        if change:
+            self._out.append(FilterEvent(m.t_ns, "ils_stuck", change))
+        rejected, change = self._ils_mon.consistency(beam, nis)
+        if change:
+            self._out.append(FilterEvent(m.t_ns, "ils_consistency", change))
+        return Reason.STUCK if stuck else Reason.INCONSISTENT if rejected else reason
+
+    def _restart(self) -> None:
+        """Drop the state (its checkpoints published first); the next fix starts it again."""
+        self._publish_final(self._cps)
+        self._state = None
+        self._cps = []
+        self._log = [m for m in self._log if m.decision is None]
+        self._log_keys = [(m.t_ns, m.seq) for m in self._log]
+        self._last_vision = None
+        self._recent_gnss = []
+        self._aid_mon.reset()
+        self._ils_mon.reset()
 
     # --- measurements --------------------------------------------------------------------------
     def _push_measurement(self, record: Record) -> None:
@@ -534,9 +627,11 @@ class EkfFilter:
             return
         ratio = float(y @ S_inv_y) / gate_threshold(settings.gate_sigma, len(y))
         if first:
-            m.decision = bool(ratio <= 1.0)
-            self._status(m.sensor, m.record, y, S, ratio, m.decision,
-                         None if m.decision else Reason.GATE, arrival=m.arrival_t_ns)
+            reason = None if ratio <= 1.0 else Reason.GATE
+            if m.sensor in (Sensor.LOCALIZER, Sensor.GLIDESLOPE):
+                reason = self._ils_checks(m, float(y @ S_inv_y), reason)
+            m.decision = reason is None
+            self._status(m.sensor, m.record, y, S, ratio, m.decision, reason, arrival=m.arrival_t_ns)
             if not m.decision:
                 return
         K = np.linalg.solve(S, H @ x.P).T  # P H^T S^-1 (S symmetric)

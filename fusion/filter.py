@@ -56,6 +56,7 @@ factors of the failed batch are counted rejected (``smoother_error``).
 """
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -78,14 +79,17 @@ from fusion.factors.baro import baro_altitude_above_origin_m, baro_factor, baro_
 from fusion.factors.gnss import (
     gnss_position_factor, gnss_position_model, gnss_velocity_factor, gnss_velocity_model,
 )
-from fusion.factors.ils import glideslope_factor, glideslope_model, localizer_factor, localizer_model
+from fusion.factors.ils import (
+    IlsBeamMonitor, glideslope_factor, glideslope_model, localizer_factor, localizer_model,
+)
+from fusion.imu_monitor import CONSEQUENCE_SPAN_NS, AidRejectionMonitor, ImuMonitor, bridge_noise
 from fusion.factors.vision import (
     BEHIND_CAMERA_RESIDUAL_PX, PointBehindCameraError, key_features_factor, key_features_model, mount_pose,
     vision_pose_prior_factor, vision_pose_residual,
 )
 from fusion.graph import (
     B, C, CommitError, E, G, L, NodeCovariance, NodeValue, SmootherGraph, V, W, X, Z,
-    gnss_biased_position_factor, vision_pose_corrected_factor,
+    gnss_biased_position_factor, imu_params, vision_pose_corrected_factor,
 )
 from fusion.noise import RobustKernel, check_covariance, noise_model
 from fusion.options import Attachment, FusionOptions, SensorFusion, VisionCoupling
@@ -108,6 +112,7 @@ _IMU_REASON = {ImuRejection.TIME_BACKWARDS: Reason.TIME_BACKWARDS,
                ImuRejection.DUPLICATE: Reason.IMU_DUPLICATE, ImuRejection.ABSURD: Reason.IMU_ABSURD}
 #: records that are not measurements (images need the vision front-end first)
 _IGNORED = frozenset({"Truth", "FrameTruth", "CameraFrame"})
+_ILS_BEAMS = frozenset({Sensor.LOCALIZER, Sensor.GLIDESLOPE})
 #: accuracies assumed when a GNSS receiver does not report them (NaN): horizontal, vertical
 #: position (m) and velocity (m/s), 1 sigma
 GNSS_DEFAULT_ACCURACY = (3.0, 5.0, 0.3)
@@ -274,7 +279,20 @@ class NavigationFilter:
         #: the updates' CPU time of this thread (what a loaded machine does not inflate; not
         #: kept for the outputs: the clock read costs ~2 us, a sixth of an output)
         self.update_cpu_ms: deque[float] = deque(maxlen=LATENCY_HISTORY)
+        #: CPU time of the marginalisation step after each update (nodes leaving the window,
+        #: their smoothed covariances), ms
+        self.marginalise_cpu_ms: deque[float] = deque(maxlen=LATENCY_HISTORY)
         self._gate_cache: dict[tuple[float, int], float] = {}
+        # IMU-fault monitoring and the ILS beam checks (fusion.imu_monitor, fusion.factors.ils):
+        # they outlive re-initialisations
+        self._imu_mon = ImuMonitor(options.imu_monitor, noiseless=meta.get("noise") == "false")
+        self._aid_mon = AidRejectionMonitor(options.imu_monitor)
+        self._nominal_imu_noise = self.imu_noise
+        self._consequence_trips = 0
+        self._last_trip_ns = -(2 ** 62)
+        self._ils_mon = IlsBeamMonitor(options.ils_stuck_samples, options.ils_stuck_min_s,
+                                       options.ils_consistency_window, options.ils_consistency_tail,
+                                       options.ils_readmit_tail)
         self._reset_state()
 
     # ------------------------------------------------------------------------------------------
@@ -321,7 +339,7 @@ class NavigationFilter:
         out: list[Output] = list(self._events)
         self._events.clear()
         if isinstance(record, ImuSample):
-            self._on_imu(record, out)
+            self._on_imu(self._imu_checked(record, out), out)
         elif type(record).__name__ in _IGNORED:
             pass  # truth and images are not measurements of this filter
         elif not isinstance(record, Record):
@@ -338,6 +356,7 @@ class NavigationFilter:
                 measurements = []
             for m in measurements:
                 self._submit(m, out)
+        self._watch_aids(out)
         out.extend(self._events)
         self._events.clear()
         return out
@@ -508,6 +527,8 @@ class NavigationFilter:
                     m.build = _rejecting(Reason.FLAG_DOWN, "beam flag down")
                 elif not math.isfinite(ddm) or abs(ddm) >= DDM_SATURATION:
                     m.build = _rejecting(Reason.BAD_VALUE, f"DDM {ddm} (saturation {DDM_SATURATION})")
+                elif self._ils_stuck(sensor, t, ddm):
+                    m.build = _rejecting(Reason.STUCK, f"DDM {ddm!r} frozen")
                 else:
                     sig = sigma * o.ils.sigma_scale
                     m.build = self._ils(ils, ddm, sig, model, factor)
@@ -809,6 +830,8 @@ class NavigationFilter:
                                   "g": cov.gb, "l": cov.ilsb[:1, :1], "e": cov.ilsb[1:, 1:]}
                     P = blocks[kind]
                 S += J @ P @ J.T
+            if self.imu_noise is not self._nominal_imu_noise:  # bridged / inflated IMU
+                S += self._bridge_growth(m.t_ns, model.jac)
         nu = np.asarray(model.innovation, float)
         if nu.shape == (1,):  # scalar aids (baro, ILS): no linear solve
             s0 = float(S[0, 0])
@@ -819,6 +842,13 @@ class NavigationFilter:
             except np.linalg.LinAlgError:
                 nis = float("inf")
         ratio = nis / self._gate(m.options.gate_sigma if m.options else 5.0, len(nu))
+        if m.sensor in _ILS_BEAMS:  # windowed consistency test (fusion.factors.ils.IlsBeamMonitor)
+            rejected, change = self._ils_mon.consistency(m.sensor.value, nis)
+            if change:
+                self._note("ils_consistency", change, m.t_ns)
+            if rejected:
+                out.append(self._status(m, Reason.INCONSISTENT, nu, S, ratio, detail=f"NIS {nis:.3g}"))
+                return
         if not math.isfinite(ratio) or ratio > 1.0:
             out.append(self._status(m, Reason.GATE, nu, S, ratio, detail=f"NIS {nis:.3g}"))
             return
@@ -906,18 +936,28 @@ class NavigationFilter:
         t0, c0 = time.perf_counter(), time.thread_time()
         base = g.newest_committed
         try:
-            leaving = g.commit(self.timeline)
+            g.commit(self.timeline, defer_marginalisation=True)
         except CommitError as exc:
             self._recover(exc, base, out)
             return
-        self.update_cpu_ms.append((time.thread_time() - c0) * 1e3)
+        # the update ends when the output predictor has the new estimate; the marginalisation
+        # of the nodes leaving the window (and their published covariances) comes after it,
+        # timed on its own (``marginalise_cpu_ms``)
+        self._rebase()
+        c1 = time.thread_time()
+        self.update_cpu_ms.append((c1 - c0) * 1e3)
         self.update_ms.append((time.perf_counter() - t0) * 1e3)
+        try:
+            leaving = g.marginalise(self.timeline)
+        except CommitError as exc:
+            self._recover(exc, g.newest_committed, out)
+            return
+        self.marginalise_cpu_ms.append((time.thread_time() - c1) * 1e3)
         for node, value, cov in leaving:
             out.append(self._smoothed(node, value, cov))
         oldest = self.timeline.oldest.t_ns
         if len(self._seen) > 4096:
             self._seen = {k: t for k, t in self._seen.items() if t >= oldest}
-        self._rebase()
 
     def _recover(self, exc: CommitError, base: Node | None, out: list[Output]) -> None:
         t = self.timeline.newest.t_ns
@@ -967,6 +1007,11 @@ class NavigationFilter:
         for f, w, dt in self.timeline.imu.segment(node.t_ns, max(t_end, node.t_ns)):
             pim.integrateMeasurement(f, w, dt)
         self._out = (node, v, pim, max(t_end, node.t_ns))
+        # what every output until the next update shares: the node's NavState and bias arrays
+        b_acc = np.array(v.bias.accelerometer(), float)
+        b_gyro = np.array(v.bias.gyroscope(), float)
+        b_acc.flags.writeable = b_gyro.flags.writeable = False
+        self._out_const = (v.navstate(), v.bias, b_acc, b_gyro)
 
     def _output(self, t_ns: int) -> StateEstimate | None:
         if self._out is None:
@@ -981,13 +1026,14 @@ class NavigationFilter:
                 for f, w, dt in imu.segment(t_done, t_ns):
                     pim.integrateMeasurement(f, w, dt)
             self._out = (node, v, pim, t_ns)
-        nav = pim.predict(v.navstate(), v.bias)
+        nav0, bias, b_acc, b_gyro = self._out_const
+        nav = pim.predict(nav0, bias)
         cov = self.graph.newest_cov if self.graph is not None else None
+        if cov is not None and self.imu_noise is not self._nominal_imu_noise:  # bridged IMU
+            cov = self._bridged_output_cov(cov, nav, t_ns - node.t_ns)
         return StateEstimate(
-            t_ns, np.asarray(nav.position(), float), np.asarray(nav.velocity(), float),
-            _quat(nav.attitude()), np.asarray(v.bias.accelerometer(), float),
-            np.asarray(v.bias.gyroscope(), float), v.zb, node.t_ns,
-            cov.pose if cov is not None else _NAN6, cov.vel if cov is not None else _NAN3)
+            t_ns, nav.position(), nav.velocity(), _quat(nav.attitude()), b_acc, b_gyro, v.zb,
+            node.t_ns, cov.pose if cov is not None else _NAN6, cov.vel if cov is not None else _NAN3)
 
     # -- initialisation ----------------------------------------------------------------------
     _t_init_ns: int = -(2 ** 62)
@@ -1068,7 +1114,10 @@ class NavigationFilter:
         tilt = math.radians(o.init_tilt_sigma_deg)
         pose_cov = np.diag([tilt ** 2] * 3 + [25.0] * 3)
         value = NodeValue(T2, vel, gtsam.imuBias.ConstantBias(), 0.0)
-        return value, self._prior_cov(pose_cov, o.init_velocity_sigma_mps)
+        # the velocity of a position difference is as uncertain as the two fixes over dt (0.1 s
+        # apart at 10 Hz: 0.3 m fixes give 4 m/s); a fixed 2 m/s prior was overconfident
+        var_p = sum(float(np.linalg.eigvalsh(np.asarray(r.cov_pose, float)[3:, 3:])[-1]) for r in (r1, r2))
+        return value, self._prior_cov(pose_cov, max(o.init_velocity_sigma_mps, math.sqrt(var_p) / dt))
 
     def _init_from_gnss(self, t_ns: int, d: tuple) -> tuple[NodeValue | None, NodeCovariance]:
         o = self.options
@@ -1085,6 +1134,137 @@ class NavigationFilter:
         value = NodeValue(gtsam.Pose3(gtsam.Rot3(R), p_B), np.asarray(v_AinN, float),
                           gtsam.imuBias.ConstantBias(), 0.0)
         return value, self._prior_cov(pose_cov, max(o.init_velocity_sigma_mps, 3 * vel_acc))
+
+    # -- IMU-fault monitoring (fusion.imu_monitor) -------------------------------------------
+    def _imu_checked(self, s: ImuSample, out: list[Output]) -> ImuSample:
+        """The direct checks on a sample the timeline will accept; returns the sample to
+        integrate: ``s`` itself, or while a sensor is faulty its bridge (the raw sample counted
+        rejected, ``imu_fault``). A sensor declared faulty re-initialises the filter from the
+        aids with the bridge's noise (the state since the fault's onset is not trusted)."""
+        from fusion.timeline import MAX_ANGULAR_RATE_RADPS, MAX_SPECIFIC_FORCE_MPS2
+
+        mon = self._imu_mon
+        latest = self.timeline.imu.latest_t_ns
+        f, w = s.f_BinB_mps2, s.omega_BinB_radps
+        if latest is not None and s.t_ns <= latest or not (
+                np.shape(f) == (3,) and np.shape(w) == (3,)
+                and float(np.abs(f).max()) <= MAX_SPECIFIC_FORCE_MPS2
+                and float(np.abs(w).max()) <= MAX_ANGULAR_RATE_RADPS):
+            return s  # the timeline rejects it (NaN fails the bounds) and says why
+        for ch in mon.check(s.t_ns, f, w):
+            if ch.faulty:
+                self.imu_noise = bridge_noise(self.imu_noise, self.options.imu_monitor, (ch.sensor,))
+                model = "zero rate" if ch.sensor == "gyro" else "the last healthy second's mean"
+                n = self.imu_noise
+                self._note("imu_fault", f"{ch.sensor} {ch.check}: {ch.detail}; bridged by {model} "
+                           f"(noise densities {n.gyro_noise_density:.3g} rad/s/sqrt(Hz), "
+                           f"{n.accel_noise_density:.3g} m/s^2/sqrt(Hz)); re-initialising from "
+                           f"the aids", s.t_ns)
+                self._reinitialise(keep_imu=False)
+            else:
+                faulty = mon.faulty_sensors()
+                self.imu_noise = bridge_noise(self._nominal_imu_noise, self.options.imu_monitor, faulty)
+                if self.graph is not None:  # the next intervals integrate with this noise
+                    self.graph.params = imu_params(self.imu_noise, self.gravity_mps2)
+                self._note("imu_recovered", f"{ch.sensor}: {ch.detail}; its samples are "
+                                            "integrated again", s.t_ns)
+        if not mon.faulty:
+            return s
+        f_b, w_b = mon.bridge(f, w)
+        bad = ", ".join(mon.faulty_sensors())
+        out.append(self._status(_Meas(Sensor.IMU, s.t_ns, s.t_ns, (), None), Reason.IMU_FAULT,
+                                detail=f"{bad} faulty: bridged"))
+        return dataclasses.replace(s, f_BinB_mps2=f_b, omega_BinB_radps=w_b)
+
+    def _watch_aids(self, out: list[Output]) -> None:
+        """The consequence check: every aid status of this push to the monitor; when the
+        independent aids are rejected together, the IMU (the shared propagation) is the suspect
+        and the filter re-initialises from the aids; after ``consequence_limit`` such trips the
+        IMU is declared faulty and its noise inflated as for a bridge."""
+        if not self.initialised:
+            return
+        for o in out:
+            if not isinstance(o, AidStatus):
+                continue
+            trip = self._aid_mon.observe(o.sensor, o.t_ns, o.fused, o.reason)
+            if trip is None:
+                continue
+            if trip.t_ns - self._last_trip_ns > CONSEQUENCE_SPAN_NS:
+                self._consequence_trips = 0  # trips that far apart are not one fault
+            self._consequence_trips += 1
+            self._last_trip_ns = trip.t_ns
+            lim = self.options.imu_monitor.consequence_limit
+            what = "the IMU (the shared propagation) is the suspect"
+            if lim and self._consequence_trips >= lim:
+                self.imu_noise = bridge_noise(self.imu_noise, self.options.imu_monitor,
+                                              ("gyro", "accelerometer"), bias_priors=True)
+                what = (f"IMU declared faulty after {self._consequence_trips} such trips: noise "
+                        f"inflated to the bridge's ({self.imu_noise.gyro_noise_density:.3g} rad/s/"
+                        f"sqrt(Hz), {self.imu_noise.accel_noise_density:.3g} m/s^2/sqrt(Hz))")
+            self._note("imu_suspect", f"{trip.detail}; {what}; re-initialising from the aids",
+                       trip.t_ns)
+            self._reinitialise(keep_imu=True)
+            return
+
+    def _bridge_growth(self, t_ns: int, jac: dict[str, np.ndarray]) -> np.ndarray:
+        """``J Q J^T`` of the process noise between the newest smoothed node and ``t_ns`` while
+        the IMU noise is inflated (a bridge): the gate's marginal is the node's, and with the
+        bridge's noise the prediction since that node is no longer negligible. Rotation
+        ``n_g^2 dt``, position ``(n_a^2 + g^2 n_g^2) dt^3 / 3``, velocity
+        ``n_a^2 dt + g^2 n_g^2 dt^3 / 3`` (isotropic; tilt errors turn gravity into acceleration)."""
+        node = self._graph().newest_committed
+        dt = max(t_ns - node.t_ns, 0) / NS + self.options.update_period_s if node else 1.0
+        n = self.imu_noise
+        gg = (self.gravity_mps2 * n.gyro_noise_density) ** 2
+        q_r = n.gyro_noise_density ** 2 * dt
+        q_p = (n.accel_noise_density ** 2 + gg) * dt ** 3 / 3.0
+        q_v = n.accel_noise_density ** 2 * dt + gg * dt ** 3 / 3.0
+        k = next(iter(jac.values())).shape[0]
+        out = np.zeros((k, k))
+        Jx = jac.get("x")
+        if Jx is not None:
+            out += (Jx[:, :3] * q_r) @ Jx[:, :3].T + (Jx[:, 3:] * q_p) @ Jx[:, 3:].T
+        Jv = jac.get("v")
+        if Jv is not None:
+            out += (Jv * q_v) @ Jv.T
+        return out
+
+    def _bridged_output_cov(self, cov: NodeCovariance, nav: gtsam.NavState, dt_ns: int) -> NodeCovariance:
+        """The current state's covariance while the IMU is bridged: the node's marginal plus
+        what the prediction over ``dt`` adds, the velocity's uncertainty ``P_v dt^2`` (large
+        right after a re-initialisation) and the bridge's process noise (:meth:`_bridge_growth`'s
+        terms); cross-covariances neglected. With a working IMU both are negligible and the
+        node's marginal is published as it is."""
+        dt = max(dt_ns, 0) / NS
+        n = self.imu_noise
+        gg = (self.gravity_mps2 * n.gyro_noise_density) ** 2
+        R = nav.attitude().matrix()  # the pose tangent's translation is in B
+        pose = np.array(cov.pose, float)
+        pose[:3, :3] += np.eye(3) * n.gyro_noise_density ** 2 * dt
+        pose[3:, 3:] += R.T @ cov.vel @ R * dt ** 2 + np.eye(3) * (n.accel_noise_density ** 2 + gg) * dt ** 3 / 3.0
+        vel = cov.vel + np.eye(3) * (n.accel_noise_density ** 2 * dt + gg * dt ** 3 / 3.0)
+        return dataclasses.replace(cov, pose=pose, vel=vel)
+
+    @property
+    def ils_rejected_beams(self) -> frozenset[str]:
+        """ILS beams the beam checks reject now (``fusion.factors.ils.IlsBeamMonitor``)."""
+        return self._ils_mon.rejected_beams
+
+    def _ils_stuck(self, sensor: Sensor, t_ns: int, ddm: float) -> bool:
+        """Stuck-value check of one ILS beam (``fusion.factors.ils.IlsBeamMonitor``)."""
+        stuck, change = self._ils_mon.stuck(sensor.value, t_ns, ddm)
+        if change:
+            self._note("ils_stuck", change, t_ns)
+        return stuck
+
+    def _reinitialise(self, keep_imu: bool) -> None:
+        """Forget the state; the next GNSS fix or vision pair starts it again."""
+        imu = self.timeline.imu
+        self._reset_state()
+        self._aid_mon.reset()
+        self._ils_mon.reset()  # its innovations were against the state being dropped
+        if keep_imu:
+            self.timeline.imu = imu
 
 
 def _rejecting(reason: Reason, detail: str) -> Callable[[Node, NodeValue], _Model]:

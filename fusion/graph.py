@@ -31,18 +31,22 @@ After an update the estimate is read per key (``calculateEstimate<T>(key)``) and
 the next update: the whole window's ``calculateEstimate()`` is never needed.
 
 **Linearise once** (``FusionOptions.linearize_once``). Every marginalisation of GTSAM's
-fixed-lag smoother re-eliminates the whole window, which is ISAM2's batch step
-(``recalculateBatch``: more than 65 % of the variables affected), and the batch step
-re-linearises *every* factor, cached or not: with Python ``CustomFactor``s that was ~60 Python
-callbacks and 10-20 ms per marginalising update. Once the newest marginal is tight
+``IncrementalFixedLagSmoother`` (the smoother before :class:`FixedLagIsam2`) re-eliminated the
+whole window, which is ISAM2's batch step (``recalculateBatch``: more than 65 % of the
+variables affected), and the batch step re-linearises *every* factor, cached or not: with
+Python ``CustomFactor``s that was ~60 Python callbacks and 10-20 ms per marginalising update.
+:class:`FixedLagIsam2` no longer re-eliminates to marginalise, but a batch step can still
+happen (start-up, a relinearisation deep in the window). Once the newest marginal is tight
 (:attr:`SmootherGraph.converged`), each Python measurement factor (not the robust ones) is
 linearised once at the current estimate and enters as a C++ ``LinearContainerFactor``
 (:meth:`SmootherGraph.linearized`), the first-order model ``A (x - x0) + b`` in the tangent
 space at ``x0``.
 
-The smoother is ``gtsam.IncrementalFixedLagSmoother`` (ISAM2 inside; in the installed GTSAM 4.3
-wheel it lives in ``gtsam`` itself, not ``gtsam_unstable``). Known failure modes of GTSAM's
-fixed-lag smoothers are kept away by construction:
+The smoother is :class:`FixedLagIsam2`: a plain ``gtsam.ISAM2`` whose elimination order is
+constrained to time order, so the nodes leaving the window are leaves of the Bayes tree and
+are marginalised by ``marginalizeLeaves`` alone (GTSAM's ``IncrementalFixedLagSmoother``
+re-eliminated the window at each marginalisation). Known failure modes of GTSAM's fixed-lag
+smoothers are kept away by construction:
 
 * a factor on a key already marginalised (or marginalised in the same update) throws; the
   timeline never accepts such a measurement, and the lag given to GTSAM
@@ -54,13 +58,18 @@ fixed-lag smoothers are kept away by construction:
   information (integration noise 1e-8 against metre-level priors) and reports an
   "indeterminate linear system";
 * factor slots are reused (``findUnusedFactorSlots``): otherwise GTSAM's factor vector keeps
-  a null slot per removed or marginalised factor and grows with the length of the run.
+  a null slot per removed or marginalised factor and grows with the length of the run;
+* ``marginalizeLeaves`` on a key that is not a leaf corrupts the tree (the wheel's release
+  build does not check): :class:`FixedLagIsam2` checks after each update that ISAM2
+  re-eliminated nothing outside its time-ordered part and raises :class:`OrderingError`
+  otherwise (never seen in the tests and benchmarks), which restarts the smoother.
 
 Any exception from GTSAM is caught by the caller (:class:`fusion.filter.NavigationFilter`),
 which re-initialises the smoother with priors from the last good estimate (:meth:`restart`).
 """
 from __future__ import annotations
 
+import bisect
 import math
 import time
 from collections import deque
@@ -101,6 +110,9 @@ def L(i: int) -> int:
 def E(i: int) -> int:
     return gtsam.symbol("e", i)
 
+
+#: the index bits of a ``gtsam.Symbol`` key (the character is in the top 8 bits)
+_INDEX_MASK = (1 << 56) - 1
 
 #: most cameras with a vision-error state (``W`` keys interleave node and camera numbers)
 MAX_BIAS_CAMERAS = 16
@@ -238,25 +250,263 @@ def imu_params(noise: ImuNoise, gravity_mps2: float) -> gtsam.PreintegrationComb
 
 def relinearize_thresholds(scale: float) -> gtsam.ISAM2ThresholdMap:
     """Per-variable ISAM2 relinearisation thresholds, ``scale`` times: pose 0.02 rad / 1 m,
-    velocity 0.5 m/s, accelerometer bias 0.05 m/s^2, gyro bias 0.005 rad/s, baro bias 1 m, GNSS
-    bias 0.5 m, camera mount correction 0.02 rad / 0.1 m, vision error 0.5 (its own sigmas).
-    (A variable whose update stays below its threshold keeps its linearisation point; its
-    delta still applies to the estimate.)"""
+    velocity 0.5 m/s, accelerometer bias 0.05 m/s^2, gyro bias 0.005 rad/s, camera mount
+    correction 0.02 rad / 0.1 m. (A variable whose update stays below its threshold keeps its
+    linearisation point; its delta still applies to the estimate.)
+
+    The additive sensor-error states (baro bias ``Z``, GNSS error ``G``, ILS beam errors ``L``,
+    ``E``, vision error ``W``) are never relinearised (infinite threshold): every factor on
+    them is linear in them (random walks, priors, ``h(X) + b`` models, marginals), so a new
+    linearisation point changes no Jacobian and no solution, only forces the re-elimination of
+    the tree from that key up (before: 1 m, 0.5 m, 1e-3 DDM, 0.5; the old nodes' ``E`` alone
+    crossed 5e-4 DDM on most relinearisation checks)."""
     m = gtsam.ISAM2ThresholdMap()
-    m.insert(("x", scale * np.array([0.02] * 3 + [1.0] * 3)))
-    m.insert(("v", scale * np.array([0.5] * 3)))
-    m.insert(("b", scale * np.array([0.05] * 3 + [0.005] * 3)))
-    m.insert(("z", scale * np.array([1.0])))
-    m.insert(("g", scale * np.array([0.5] * 3)))
-    m.insert(("l", scale * np.array([1e-3])))
-    m.insert(("e", scale * np.array([1e-3])))
-    m.insert(("c", scale * np.array([0.02] * 3 + [0.1] * 3)))
-    m.insert(("w", scale * np.array([0.5] * 6)))
+    for c, v in relinearize_threshold_values(scale).items():
+        m.insert((c, v))
     return m
 
 
+def relinearize_threshold_values(scale: float) -> dict[str, np.ndarray]:
+    """The thresholds of :func:`relinearize_thresholds` by key character."""
+    inf = np.inf
+    return {"x": scale * np.array([0.02] * 3 + [1.0] * 3), "v": scale * np.array([0.5] * 3),
+            "b": scale * np.array([0.05] * 3 + [0.005] * 3), "z": np.full(1, inf),
+            "g": np.full(3, inf), "l": np.full(1, inf), "e": np.full(1, inf),
+            "c": scale * np.array([0.02] * 3 + [0.1] * 3), "w": np.full(6, inf)}
+
+
+class OrderingError(RuntimeError):
+    """:class:`FixedLagIsam2` found a key re-eliminated outside its time-ordered suffix."""
+
+
+class FixedLagIsam2:
+    """A fixed-lag smoother on a plain ``gtsam.ISAM2`` that marginalises with
+    ``marginalizeLeaves`` alone, without re-eliminating the window.
+
+    GTSAM's ``IncrementalFixedLagSmoother`` lets ISAM2 order the variables freely and, at each
+    marginalisation, forces the leaving keys to the front by re-eliminating them and everything
+    above them: with an IMU chain that is the whole window (ISAM2's batch step, every factor
+    re-linearised), 2.5-4.5 ms per marginalising update. Here every update constrains the
+    elimination order of the keys it re-eliminates to **time order** (``constrainedKeys``: one
+    group per node time, the camera-mount keys last), so the Bayes tree stays a chain with the
+    oldest node in the leaf and the newest at the root, and the keys that leave are always
+    leaves: ``marginalizeLeaves`` just drops their cliques and keeps their marginal.
+
+    The groups must be consecutive small numbers below the count of variables ISAM2
+    re-eliminates (CCOLAMD refuses larger ones: "ccolamd failed"), and a key ISAM2 re-eliminates
+    without a group would be ordered freely. So the update names its own re-eliminated set: the
+    *suffix* of the window from the oldest node it touches (keys of the new factors and values,
+    of the removed factors and, on the updates where ISAM2 checks relinearisation, the oldest
+    node its partial check reaches, :meth:`_relinearisation_start`) plus one older node (its
+    trailing keys can share a clique with the first; a relinearised key also marks the clique
+    that has it in its separator, the next older node), passed as ``extraReelimKeys`` and
+    numbered 1, 2, ... in time order; on relinearisation updates every key older than the
+    touched part is a ``noRelinKeys``. In a time-ordered chain that suffix is what ISAM2
+    re-eliminates anyway (the cliques of the touched keys and their ancestors), so forcing it
+    costs little; when it is half the window or more, every key gets a group (ISAM2's batch
+    step orders all of them). After the update the count of re-eliminated variables is
+    checked against the suffix (:class:`OrderingError`).
+
+    The API is the part of ``IncrementalFixedLagSmoother`` that ``SmootherGraph`` uses
+    (``update``, ``timestamps``, ``calculateEstimate*``, ``marginalCovariance``,
+    ``getISAM2``, ``getISAM2Result``), with the keys' times given to ``update`` as well.
+    """
+
+    #: the key-time of the camera-mount keys (never marginalised: the root of the tree)
+    LAST = 1 << 62
+
+    def __init__(self, lag_s: float, params: gtsam.ISAM2Params, thresholds: dict[str, np.ndarray]) -> None:
+        self.lag_s = float(lag_s)
+        self.isam = gtsam.ISAM2(params)
+        self._skip = max(int(params.relinearizeSkip), 1)
+        #: the finite relinearisation thresholds, by key character code (the others: never)
+        self._finite = {ord(c): np.asarray(v, float) for c, v in thresholds.items()
+                        if np.all(np.isfinite(v))}
+        self._order: list[int] = []  # the node times in the smoother, sorted (LAST: mounts)
+        self._keys_at: dict[int, list[int]] = {}  # node time -> its keys
+        self._stamp_at: dict[int, float] = {}  # node time -> marginalisation stamp, s
+        self._time_of: dict[int, int] = {}  # key -> node time
+        self._check: dict[int, np.ndarray] = {}  # keys with a finite threshold -> threshold
+        self._newest_stamp = -math.inf
+        self._count = 0
+        self._result: gtsam.ISAM2Result | None = None
+        self.marginalised = 0  # keys marginalised so far (diagnostics)
+
+    # -- the IncrementalFixedLagSmoother API used by SmootherGraph ---------------------------
+    def timestamps(self) -> dict[int, float]:
+        """Stamp of every key in the smoother (the mounts: the newest)."""
+        return {k: (self._newest_stamp if t == self.LAST else self._stamp_at[t])
+                for k, t in self._time_of.items()}
+
+    def getISAM2(self) -> gtsam.ISAM2:
+        return self.isam
+
+    def getISAM2Result(self) -> gtsam.ISAM2Result:
+        return self._result
+
+    def calculateEstimatePose3(self, key: int) -> gtsam.Pose3:
+        return self.isam.calculateEstimatePose3(key)
+
+    def calculateEstimateVector(self, key: int) -> np.ndarray:
+        return self.isam.calculateEstimateVector(key)
+
+    def calculateEstimateConstantBias(self, key: int) -> gtsam.imuBias.ConstantBias:
+        return self.isam.calculateEstimateConstantBias(key)
+
+    def marginalCovariance(self, key: int) -> np.ndarray:
+        return self.isam.marginalCovariance(key)
+
+    # -- update ------------------------------------------------------------------------------
+    def _relinearisation_start(self, isam: gtsam.ISAM2) -> int:
+        """Oldest node time ISAM2's partial relinearisation check reaches: it walks the tree
+        from the root and descends into a clique's children only when one of the clique's keys
+        (frontal or separator) has a delta above its threshold; on the time-ordered chain
+        (one clique per node, its separator the next newer node) it stops after two
+        consecutive nodes without such a key. (Keys older than this are passed as
+        ``noRelinKeys``, so a deeper clique than predicted is never relinearised.)"""
+        fixed = set(isam.getFixedVariables())  # ISAM2 never relinearises these
+        nodes = [t for t in self._order if t != self.LAST]
+        newest = nodes[-1] if nodes else self.LAST
+        keys = [k for k in self._check if k not in fixed]
+        exceed: set[int] = set()
+        if keys:  # one vector of the deltas of those keys, one comparison
+            d = np.abs(np.asarray(isam.getDelta().vector(keys)).ravel())
+            th = np.concatenate([self._check[k] for k in keys])
+            over = d > th
+            if over.any():
+                ends = np.cumsum([len(self._check[k]) for k in keys])
+                for j in np.unique(np.searchsorted(ends, np.flatnonzero(over), side="right")):
+                    t = self._time_of[keys[j]]
+                    exceed.add(newest if t == self.LAST else t)  # the mounts sit in the root
+        start = self.LAST
+        newer = False
+        for t in reversed(nodes):
+            own = t in exceed
+            if not (own or newer):
+                break
+            start = t
+            newer = own
+        return start
+
+    def update(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
+               stamps: dict[int, float], removals: list[int], times: dict[int, int],
+               marginalise: bool = True) -> None:
+        """Add ``graph``/``values`` (``stamps``: the marginalisation stamp of each new key, s;
+        ``times``: every new key's node time, for the ordering), remove the factor slots
+        ``removals``, then (``marginalise``, else left to :meth:`marginalise`) marginalise
+        every key with a stamp older than the newest stamp minus the lag
+        (``IncrementalFixedLagSmoother``'s rule)."""
+        isam = self.isam
+        time_of = self._time_of
+        new_at: dict[int, list[int]] = {}
+        for k, t in times.items():
+            if k not in time_of:
+                new_at.setdefault(t, []).append(k)
+        touched = set(new_at)
+        for k in graph.keyVector():
+            t = time_of.get(k)
+            if t is not None:
+                touched.add(t)
+        if removals:
+            factors = isam.getFactorsUnsafe()
+            for slot in removals:
+                for k in factors.at(slot).keys():
+                    touched.add(time_of[k])
+        self._count += 1
+        relin_check = self._count % self._skip == 0 and bool(self._order)
+        start = min(touched) if touched else self.LAST
+        if relin_check:  # ISAM2 checks relinearisation in this update
+            start = min(start, self._relinearisation_start(isam))
+        order = self._order
+        if new_at:
+            order = list(order)
+            for t in sorted(new_at):
+                if t not in self._keys_at:
+                    bisect.insort(order, t)
+        # one node more: the trailing keys of the node before the start can share a clique with
+        # it (the junction tree merges a clique into its parent when the separators nest) and
+        # are then re-eliminated too; they must have their group
+        first = max(bisect.bisect_left(order, start) - 1, 0)
+        keys_at = self._keys_at
+        n_old = sum(len(keys_at.get(t, ())) for t in order[first:])
+        if 2 * n_old >= len(time_of):
+            # ISAM2 may take its batch step (65 % of the variables affected), which orders
+            # every variable: all of them get a group, and all are re-eliminated so that the
+            # groups stay below the count of re-eliminated variables
+            first = 0
+        constrained = gtsam.KeyGroupMap()
+        reelim = gtsam.KeyList()
+        for g, t in enumerate(order[first:], 1):
+            for k in keys_at.get(t, ()):
+                constrained.insert2(k, g)
+                reelim.push_back(k)
+            for k in new_at.get(t, ()):
+                constrained.insert2(k, g)
+        no_relin = None
+        if relin_check and first > 0:
+            # nothing older than ``start`` may be relinearised: a relinearised key marks the
+            # cliques that have it in their separator (the next older node, here the extra
+            # node of the suffix), and a relinearised key there would reach one node further
+            no_relin = gtsam.KeyList()
+            for t in order[:first + 1]:
+                for k in keys_at.get(t, ()):
+                    no_relin.push_back(k)
+        self._result = isam.update(graph, values, list(removals), constrained, no_relin, reelim)
+        # the invariant, checked (two integers): ISAM2 re-eliminated no key outside the
+        # suffix (it counts the affected keys plus the new factors' keys, a list, not a set).
+        # A key outside has no group and may be ordered above a newer one; marginalising it
+        # later would corrupt the tree (the wheel's release build does not check leaves), so
+        # the update is refused and the caller restarts the smoother.
+        n_re = self._result.getVariablesReeliminated()
+        if n_re > reelim.size() + len(self._result.getObservedKeys()):
+            name = gtsam.DefaultKeyFormatter
+            raise OrderingError(
+                f"ISAM2 re-eliminated {n_re} variables, more than the {reelim.size()} of the "
+                f"time-ordered suffix and the {len(self._result.getObservedKeys())} new factors' "
+                f"keys (suffix {[name(k) for k in reelim]}, marked "
+                f"{[name(k) for k in self._result.getMarkedKeys()]}, observed "
+                f"{[name(k) for k in self._result.getObservedKeys()]})")
+        th = self._finite
+        for t, ks in new_at.items():
+            keys_at.setdefault(t, []).extend(ks)
+            if t != self.LAST:
+                self._stamp_at[t] = stamps[ks[0]]
+            for k in ks:
+                time_of[k] = t
+                v = th.get(k >> 56)  # the key's character (gtsam.Symbol layout)
+                if v is not None:
+                    self._check[k] = v
+        self._order = order
+        self._newest_stamp = max(self._newest_stamp, max(stamps.values(), default=-math.inf))
+        if marginalise:
+            self.marginalise()
+
+    def marginalise(self) -> int:
+        """Marginalise every key stamped before the newest stamp minus the lag (the leaves of
+        the time-ordered tree); returns how many."""
+        cutoff = self._newest_stamp - self.lag_s
+        n = 0
+        while n < len(self._order) and self._order[n] != self.LAST and self._stamp_at[self._order[n]] < cutoff:
+            n += 1
+        if not n:
+            return 0
+        keys = gtsam.KeyList()
+        count = 0
+        for t in self._order[:n]:
+            for k in self._keys_at.pop(t):
+                keys.push_back(k)
+                del self._time_of[k]
+                self._check.pop(k, None)
+                count += 1
+            del self._stamp_at[t]
+        del self._order[:n]
+        self.isam.marginalizeLeaves(keys)
+        self.marginalised += count
+        return count
+
+
 class SmootherGraph:
-    """Pending batch + ``IncrementalFixedLagSmoother``.
+    """Pending batch + the fixed-lag smoother (:class:`FixedLagIsam2`).
 
     Args:
         options: fusion options (lag, relinearisation, baro random walk).
@@ -281,6 +531,8 @@ class SmootherGraph:
         self._est: dict[int, NodeValue] = {}
         self._est_corr: dict[int, gtsam.Pose3] = {}
         self._est_ok = True
+        #: preintegrations by (start time, bias bytes) -> (pim, end time), until the next update
+        self._pim_cache: dict[tuple[int, bytes], tuple[gtsam.PreintegratedCombinedMeasurements, int]] = {}
         self.newest_committed: Node | None = None
         self.newest_cov: NodeCovariance | None = None
         self._cov_t_ns: int | None = None
@@ -306,7 +558,8 @@ class SmootherGraph:
         # cached linear factors) stay as long as the window instead of growing with the run
         # (measured over 3 min: 166 slots instead of 9 160, no update-time difference)
         p.findUnusedFactorSlots = True
-        self.smoother = gtsam.IncrementalFixedLagSmoother(self.options.smoother_lag_s, p)
+        self.smoother = FixedLagIsam2(self.options.smoother_lag_s, p,
+                                      relinearize_threshold_values(self.options.relinearize_threshold))
 
     # -- time ------------------------------------------------------------------------------
     def stamp(self, t_ns: int) -> float:
@@ -351,10 +604,35 @@ class SmootherGraph:
 
     def preintegrate(self, timeline: Timeline, t0_ns: int, t1_ns: int,
                      bias: gtsam.imuBias.ConstantBias) -> gtsam.PreintegratedCombinedMeasurements:
-        """Combined preintegration of the raw IMU over ``[t0_ns, t1_ns)``."""
+        """Combined preintegration of the raw IMU over ``[t0_ns, t1_ns)``.
+
+        The result is valid until the next call (use it at once: a ``CombinedImuFactor``
+        copies it). Preintegrations are cached per start time and bias until the next update:
+        the same span again (GNSS position and velocity, localizer and glide slope share their
+        capture time; a new node's interval, integrated for its initial guess and again at the
+        commit) returns the cached one, and a later end continues it when the cached end is the
+        start of an IMU sample (the same integration steps as from scratch, bitwise; measured
+        on the 60 s benchmark replay: 1 285 of 4 241 calls answered from the cache, no
+        continuation, as the sensors' capture times do not fall on IMU sample starts; a
+        continuation from inside a sample would not be bitwise, and ``copy.copy`` of a
+        preintegration costs ~1 ms in the wheel)."""
+        imu = timeline.imu
+        key = (int(t0_ns), bias.vector().tobytes())
+        hit = self._pim_cache.get(key)
+        if hit is not None:
+            pim, t_done = hit
+            if t1_ns == t_done:
+                return pim
+            if t1_ns > t_done and imu.starts_at(t_done):
+                for f, w, dt in imu.segment(t_done, t1_ns):
+                    pim.integrateMeasurement(f, w, dt)
+                self._pim_cache[key] = (pim, int(t1_ns))
+                return pim
         pim = gtsam.PreintegratedCombinedMeasurements(self.params, bias)
-        for f, w, dt in timeline.imu.segment(t0_ns, t1_ns):
+        for f, w, dt in imu.segment(t0_ns, t1_ns):
             pim.integrateMeasurement(f, w, dt)
+        if len(self._pim_cache) < 256:
+            self._pim_cache[key] = (pim, int(t1_ns))
         return pim
 
     def predict(self, timeline: Timeline, left: Node, t_ns: int) -> NodeValue:
@@ -450,8 +728,7 @@ class SmootherGraph:
 
     def _key_value(self, key: int, values: gtsam.Values) -> None:
         """Insert the current estimate of ``key`` into ``values``."""
-        sym = gtsam.Symbol(key)
-        c, n = chr(sym.chr()), sym.index()
+        c, n = chr(key >> 56), key & _INDEX_MASK  # gtsam.Symbol's layout, without the object
         if c == "c":
             values.insert(key, self.correction(n))
             return
@@ -474,7 +751,7 @@ class SmootherGraph:
         elif c == "e":
             values.insert(key, np.asarray(v.ilsb[1:], float))
         else:
-            raise ValueError(f"no estimate for key {sym.string()}")
+            raise ValueError(f"no estimate for key {gtsam.DefaultKeyFormatter(key)}")
 
     def linearized(self, factor: gtsam.NonlinearFactor) -> gtsam.NonlinearFactor:
         """``factor`` linearised once at the current estimate, as a C++
@@ -493,11 +770,11 @@ class SmootherGraph:
         return factor
 
     # -- commit ----------------------------------------------------------------------------
-    def commit(self, timeline: Timeline) -> list[tuple[Node, NodeValue, tuple[np.ndarray, np.ndarray] | None]]:
-        """Send the batch to the smoother. Returns the nodes this update marginalises (removed
-        from ``timeline``), oldest first, with their estimates and, for grid nodes when
-        ``options.smoothed_covariance_period_s``, their (pose, velocity) marginal covariances, both read
-        just before the update (grid nodes on multiples of ``smoothed_covariance_period_s``).
+    def commit(self, timeline: Timeline, defer_marginalisation: bool = False
+               ) -> list[tuple[Node, NodeValue, tuple[np.ndarray, np.ndarray] | None]]:
+        """Send the batch to the smoother, then (unless ``defer_marginalisation``: the caller
+        calls :meth:`marginalise` once it has read the new estimate) marginalise the nodes older
+        than the lag and return them as :meth:`marginalise` does.
 
         Raises:
             CommitError: GTSAM raised; the smoother is then unusable (call :meth:`restart`).
@@ -517,7 +794,9 @@ class SmootherGraph:
         g_rate = self.options.gnss_bias_sigma_m * np.sqrt(2.0 / self.options.gnss_bias_tau_s)
         o = self.options
         l_rate = np.array([o.ils_bias_sigma_loc_ddm, o.ils_bias_sigma_gs_ddm]) * np.sqrt(2.0 / o.ils_bias_tau_s)
+        times: dict[int, int] = {}  # every new key's node time (the elimination order)
         for i, v in b.values.items():
+            n_stamps = len(stamps)
             s = self.stamp(b.nodes[i].t_ns)
             values.insert(X(i), v.pose)
             values.insert(V(i), v.vel)
@@ -535,6 +814,8 @@ class SmootherGraph:
             for j in cams:
                 values.insert(W(i, j), np.asarray(v.wb[j], float))
                 stamps[W(i, j)] = s
+            if len(stamps) > n_stamps:
+                times.update(dict.fromkeys(list(stamps)[n_stamps:], b.nodes[i].t_ns))
         for f in b.priors:
             graph.add(f)
         for j in sorted(self._new_corrections):
@@ -545,6 +826,7 @@ class SmootherGraph:
         newest_stamp = self.stamp(timeline.newest.t_ns)
         for j in self.corrections:
             stamps[C(j)] = newest_stamp
+            times[C(j)] = FixedLagIsam2.LAST
         ivs = sorted(b.intervals.values(), key=lambda iv: iv.left.t_ns)
         q2 = self.options.baro_bias_rw_m ** 2
         for iv in ivs:
@@ -578,20 +860,13 @@ class SmootherGraph:
         for terms in groups.values():
             graph.add(self._measurement_factor(predicted_group_factor(terms), freeze))
         newest = timeline.newest
-        cutoff = self.marginalisation_cutoff_s(newest)
-        leaving = []
-        for node in timeline.nodes[:-1]:
-            if self.stamp(node.t_ns) >= cutoff:
-                break
-            if node.committed:
-                cov = self.pose_vel_covariance(node) if self.wants_covariance(node) else None
-                leaving.append((node, self.value(node), cov))
         try:
-            self.smoother.update(graph, values, stamps, list(b.removals))
+            self.smoother.update(graph, values, stamps, list(b.removals), times, False)
             self.removed_factors += len(b.removals)
             slots = list(self.smoother.getISAM2Result().getNewFactorsIndices())
             self._est.clear()
             self._est_corr.clear()
+            self._pim_cache.clear()
         except (RuntimeError, ValueError, IndexError) as exc:
             self._est_ok = False  # keep what was read before; the smoother is not trusted
             tags = b.tags()
@@ -608,12 +883,53 @@ class SmootherGraph:
             node.committed = True
         self.batch = _Batch()
         self.newest_committed = newest
-        timeline.drop_before(lambda t: self.stamp(t) < cutoff)
+        self.update_times_s.append(time.perf_counter() - t_start)
+        if defer_marginalisation:
+            return []
+        return self.marginalise(timeline)
+
+    def marginalise(self, timeline: Timeline) -> list[tuple[Node, NodeValue, tuple[np.ndarray, np.ndarray] | None]]:
+        """Refresh the newest node's marginal covariance (every ``covariance_period_s``) and
+        marginalise the nodes older than the lag (after :meth:`commit` with
+        ``defer_marginalisation``; a no-op when there are none). Returns them, oldest first,
+        with their estimates and, for grid nodes on multiples of
+        ``smoothed_covariance_period_s``, their (pose, velocity) marginal covariances, both read
+        after the update, just before the marginalisation; removes them from ``timeline``.
+
+        Raises:
+            CommitError: GTSAM raised (no measurement tags: the update itself succeeded).
+        """
+        if self.newest_committed is None or not timeline.nodes:
+            return []
+        newest = self.newest_committed
         period = int(self.options.covariance_period_s * NS)
         if self._cov_t_ns is None or newest.t_ns - self._cov_t_ns >= period:
-            self.newest_cov = self.covariance(newest)
+            # the newest node's marginal for the gates (every covariance_period_s): here, after
+            # the new estimate is out and before the next measurement is gated
+            try:
+                self.newest_cov = self.covariance(newest)
+            except (RuntimeError, ValueError, IndexError) as exc:
+                self._est_ok = False
+                raise CommitError(f"GTSAM marginal covariance failed: {str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__}", []) from exc
             self._cov_t_ns = newest.t_ns
-        self.update_times_s.append(time.perf_counter() - t_start)
+        cutoff = self.marginalisation_cutoff_s(timeline.newest)
+        leaving = []
+        try:
+            for node in timeline.nodes[:-1]:
+                if self.stamp(node.t_ns) >= cutoff:
+                    break
+                if node.committed:
+                    cov = self.pose_vel_covariance(node) if self.wants_covariance(node) else None
+                    leaving.append((node, self.value(node), cov))
+            if leaving:
+                self.smoother.marginalise()
+        except (RuntimeError, ValueError, IndexError) as exc:
+            self._est_ok = False
+            raise CommitError(f"GTSAM marginalisation failed ({len(leaving)} nodes leaving): "
+                              f"{str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__}",
+                              []) from exc
+        if leaving:
+            timeline.drop_before(lambda t: self.stamp(t) < cutoff)
         return leaving
 
     def covariance(self, node: Node) -> NodeCovariance:
@@ -632,8 +948,29 @@ class SmootherGraph:
         return node.grid and period > 0 and node.t_ns % period == 0
 
     def pose_vel_covariance(self, node: Node) -> tuple[np.ndarray, np.ndarray]:
+        """Marginal (pose 6x6, velocity 3x3) covariances of a committed node.
+
+        Not through ISAM2's ``marginalCovariance``: the Bayes tree is rooted at the newest
+        node, so an old node's marginal needs the shortcut from its clique to the root, rebuilt
+        after every update (3.4 ms for the oldest node of a 14-node window). Instead the
+        smoother's factors are linearised at its linearisation point (the same linear system
+        ISAM2 holds; 0.2 ms, the Python factors already converted by ``linearize_once``) and
+        every other variable is eliminated (``GaussianFactorGraph.marginal``, 0.6 ms): the
+        joint information of ``(X, V)``, inverted. Same figures as ``marginalCovariance`` to
+        ~1e-7 relative (``tests/test_fusion.py``)."""
         i = node.index
-        return self.smoother.marginalCovariance(X(i)), self.smoother.marginalCovariance(V(i))
+        isam = self.smoother.getISAM2()
+        gf = isam.getFactorsUnsafe().linearize(isam.getLinearizationPoint())
+        kx, kv = X(i), V(i)
+        order = gtsam.Ordering()
+        order.push_back(kx)
+        order.push_back(kv)
+        try:  # QR, as the smoother (Cholesky squares the IMU information's condition number)
+            info = gf.marginal([kx, kv], gtsam.EliminateQR).augmentedHessian(order)[:-1, :-1]
+            cov = np.linalg.inv(0.5 * (info + info.T))
+        except (RuntimeError, np.linalg.LinAlgError):
+            return self.smoother.marginalCovariance(kx), self.smoother.marginalCovariance(kv)
+        return cov[:6, :6].copy(), cov[6:, 6:].copy()
 
     def restart(self, timeline: Timeline, node: Node, value: NodeValue,
                 cov: NodeCovariance) -> list[Node]:
@@ -651,6 +988,7 @@ class SmootherGraph:
                 newer_values[n.index] = None
         gone = timeline.reset_to(node)
         self._new_smoother()
+        self._pim_cache.clear()
         self._est.clear()
         self._est_corr.clear()
         self._est_ok = True

@@ -39,7 +39,9 @@ attempt that computed one (fused or gated), ``NIS = nu^T S^-1 nu``, summed over 
 ``innovation_window_s`` of capture time, against ``chi2_n^-1(1 - innovation_false_alert_probability)``
 with ``n`` the summed dimensions; ``ratio > 1`` is inconsistent. GNSS also gets a test of its
 position against its own velocity (:class:`GnssConsistency`), which sees a slow ramp the
-filter follows.
+filter follows, and a sequential test of a position ramp of unknown onset and slope against
+that velocity (:class:`GnssRampTest`, a GLR with the receiver's correlated error modelled,
+horizontal and vertical separately, thresholds from the nominal distribution).
 
 **Decisions** (after ``settling_s`` of every solution's estimates). Evidence against sensor
 ``j``: ``max(separation ratio, innovation ratio of j in the published solution)``; a
@@ -48,7 +50,7 @@ separation-only evidence must persist ``confirm_s`` (covariances are refreshed e
 candidates are the monitored sensors whose sub-solution is consistent (every innovation ratio
 <= 1) and whose evidence is > 1. Sensor ``j`` is excluded only when it is the one candidate
 *and* a test of ``j`` itself failed (its innovation test in the published solution, or the
-GNSS consistency test): a separation alone is symmetric, sub-solution ``j`` differs from the
+GNSS consistency or ramp test): a separation alone is symmetric, sub-solution ``j`` differs from the
 published one as much when ``j`` is faulty as when a sensor the sub-solution leans on without
 ``j`` is (the published one hides that fault behind ``j``: ILS beam bends separate the
 GNSS-excluded sub-solution while GNSS holds the published one). Two candidates are ambiguous.
@@ -123,6 +125,9 @@ _AID_OWNER = {aid: s for s, aids in SENSOR_AIDS.items() for aid in aids}
 AXES = ("lateral", "longitudinal", "vertical")
 #: ``AidStatus.reason`` of a record withheld from the published solution (sensor excluded)
 EXCLUDED_REASON = "integrity_excluded"
+#: default thresholds of the GNSS ramp GLR (:class:`GnssRampTest`), horizontal (chi2_2) and
+#: vertical (chi2_1) statistic, set from the nominal distribution (``docs/integrity.md``)
+GNSS_RAMP_THRESHOLDS = (28.0, 23.5)
 
 
 # --------------------------------------------------------------------------------------------
@@ -171,6 +176,13 @@ class IntegrityOptions:
             (:class:`GnssConsistency`; evidence against GNSS like an innovation test).
         gnss_consistency_window_s: its window, s.
         gnss_consistency_false_alert_probability: its tail probability per fix.
+        gnss_ramp_test: run the GNSS ramp GLR (:class:`GnssRampTest`: the position against the
+            receiver's velocity, slope and onset estimated jointly; evidence against GNSS like
+            an innovation test, horizontal and vertical separately).
+        gnss_ramp_window_s: its window, s.
+        gnss_ramp_threshold_h, gnss_ramp_threshold_v: its thresholds on the horizontal
+            (chi2_2 per onset) and vertical (chi2_1 per onset) statistic, set from the nominal
+            distribution of its maximum over approaches (``docs/integrity.md``).
         rebuild_after_exclusion: after an exclusion, rebuild the sub-solutions of the remaining
             sensors (excluding two sensors each) by replaying ``history_s`` of records. Off by
             default: measured, the doubly-excluded graph filters are not consistent enough
@@ -204,6 +216,10 @@ class IntegrityOptions:
     gnss_consistency: bool = True
     gnss_consistency_window_s: float = 2.0
     gnss_consistency_false_alert_probability: float = 1e-5
+    gnss_ramp_test: bool = True
+    gnss_ramp_window_s: float = 6.0
+    gnss_ramp_threshold_h: float = GNSS_RAMP_THRESHOLDS[0]
+    gnss_ramp_threshold_v: float = GNSS_RAMP_THRESHOLDS[1]
     rebuild_after_exclusion: bool = False
     latch_after_exclusion: bool = True
 
@@ -228,7 +244,8 @@ class IntegrityOptions:
             raise ValueError(f"sub_estimator must be 'graph' or 'ekf' (got {self.sub_estimator!r})")
         for name in ("innovation_window_s", "covariance_period_s", "status_period_s",
                      "separation_sigma_floor_m", "history_s", "confirm_s", "settling_s",
-                     "gnss_consistency_window_s"):
+                     "gnss_consistency_window_s", "gnss_ramp_window_s", "gnss_ramp_threshold_h",
+                     "gnss_ramp_threshold_v"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be > 0 (got {v!r})")
@@ -268,6 +285,10 @@ class _Integrity(config.Schema):
     gnss_consistency: bool = True
     gnss_consistency_window_s: float = pydantic.Field(2.0, gt=0, le=60, allow_inf_nan=False)
     gnss_consistency_false_alert_probability: float = pydantic.Field(1e-5, gt=0, lt=0.5, allow_inf_nan=False)
+    gnss_ramp_test: bool = True
+    gnss_ramp_window_s: float = pydantic.Field(6.0, ge=0.5, le=30, allow_inf_nan=False)
+    gnss_ramp_threshold_h: float = pydantic.Field(GNSS_RAMP_THRESHOLDS[0], gt=0, le=1e4, allow_inf_nan=False)
+    gnss_ramp_threshold_v: float = pydantic.Field(GNSS_RAMP_THRESHOLDS[1], gt=0, le=1e4, allow_inf_nan=False)
     rebuild_after_exclusion: bool = False
     latch_after_exclusion: bool = True
 
@@ -498,6 +519,129 @@ class GnssConsistency:
         return ratio
 
 
+class GnssRampTest:
+    """Sequential test of a GNSS position ramp of unknown onset and slope (GLR), per fix.
+
+    Over the fixes ``0..m`` of the last ``window_s`` the residual of the position against the
+    receiver's own velocity (as :class:`GnssConsistency`, per axis of N)::
+
+        d_i = (p_i - p_0) - sum_{l<i} (t_l+1 - t_l) (v_l + v_l+1) / 2
+            = c + e_i - V_i                 (c = -e_0 free; e the position error, V the
+                                             integrated velocity error)
+
+    Noise model (the fusion options' receiver error, the fix's reported accuracies)::
+
+        Cov(e_i, e_j) = s_b^2 exp(-|t_i - t_j| / tau) + s_w,i^2 delta_ij,  s_w^2 = acc^2 - s_b^2
+        Cov(V) = C diag(s_vel^2) C^T       (C the trapezoid weights)
+
+    A ramp of slope ``a`` from fix ``k`` adds ``a h_k``, ``h_k,i = max(t_i - t_k, 0)``. For every
+    onset ``k`` the generalised least squares fit of ``[1, h_k]`` gives the slope and its
+    statistic ``T_k = a_k^2 / var(a_k)`` (chi-square with 1 dof per axis under no fault). The
+    horizontal statistic is ``max_k (T_N,k + T_E,k)`` (chi2_2: the direction is unknown), the
+    vertical ``max_k T_D,k``; each against its own threshold (``thresholds``). Unlike the
+    end-point test it uses every fix after the onset and the offset the fixes before it pin
+    down; its power against a ramp is limited by the receiver's correlated error, whose
+    increments (variance ``2 s_b^2 dt / tau``) look like a ramp over short times.
+    """
+
+    def __init__(self, frame: Any, window_s: float, sigma_b_m: np.ndarray, tau_s: float,
+                 thresholds: tuple[float, float], max_gap_s: float = 1.0,
+                 min_onset_age_s: float = 0.0) -> None:
+        self.frame = frame
+        self.window_ns = int(round(window_s * NS))
+        self.max_gap_ns = int(round(max_gap_s * NS))
+        self.sigma_b_m = np.asarray(sigma_b_m, float)
+        self.tau_s = float(tau_s)
+        self.thresholds = (float(thresholds[0]), float(thresholds[1]))
+        self.min_onset_age_s = float(min_onset_age_s)
+        self._fixes: deque[tuple[int, np.ndarray, np.ndarray, np.ndarray, float]] = deque()
+        #: (horizontal statistic, vertical statistic, slope N (3,) m/s of the best onset,
+        #:  onset age s) of the last test
+        self.last: tuple[float, float, np.ndarray, float] = (0.0, 0.0, np.zeros(3), 0.0)
+
+    def add_fix(self, fix: GnssFix) -> tuple[float, float] | None:
+        """``(horizontal, vertical)`` statistic / threshold ratios of the test ending at this fix
+        (None: fix not usable, or fewer than three fixes in the window)."""
+        from datasets.records import GnssFixType
+
+        acc = np.array([fix.h_acc_m, fix.h_acc_m, fix.v_acc_m], float)
+        if (fix.fix_type < GnssFixType.FIX_3D or not np.all(np.isfinite(acc)) or not np.all(acc > 0)
+                or not (math.isfinite(fix.vel_acc_mps) and fix.vel_acc_mps > 0)):
+            return None
+        p = np.asarray(self.frame.geodetic_to_ned(fix.lat_deg, fix.lon_deg, fix.height_m), float)
+        v = np.asarray(fix.v_inN_mps, float)
+        if not (np.all(np.isfinite(p)) and np.all(np.isfinite(v))) or np.linalg.norm(p) > 1e6:
+            return None
+        return self.add(int(fix.t_ns), p, v, acc, float(fix.vel_acc_mps))
+
+    def add(self, t_ns: int, p_m: np.ndarray, v_mps: np.ndarray, acc_m: np.ndarray,
+            vel_acc_mps: float) -> tuple[float, float] | None:
+        """As :meth:`add_fix` from the fix's position and velocity (N, m and m/s) and its
+        reported 1-sigma accuracies per axis."""
+        t = int(t_ns)
+        if self._fixes and t <= self._fixes[-1][0]:
+            return None
+        if self._fixes and t - self._fixes[-1][0] > self.max_gap_ns:
+            self._fixes.clear()
+        s_w2 = np.maximum(np.asarray(acc_m, float) ** 2 - self.sigma_b_m ** 2, 0.05 ** 2)
+        self._fixes.append((t, np.asarray(p_m, float), np.asarray(v_mps, float), s_w2, vel_acc_mps))
+        while len(self._fixes) > 3 and t - self._fixes[1][0] >= self.window_ns:
+            self._fixes.popleft()
+        if len(self._fixes) < 3:
+            return None
+        stat_h, stat_v, slope, age = ramp_glr(list(self._fixes), self.sigma_b_m, self.tau_s,
+                                             self.min_onset_age_s)
+        self.last = (stat_h, stat_v, slope, age)
+        return stat_h / self.thresholds[0], stat_v / self.thresholds[1]
+
+
+def ramp_glr(fixes: list[tuple[int, np.ndarray, np.ndarray, np.ndarray, float]],
+             sigma_b_m: np.ndarray, tau_s: float,
+             min_onset_age_s: float = 0.0) -> tuple[float, float, np.ndarray, float]:
+    """The GLR statistics of :class:`GnssRampTest` over ``fixes`` ``(t_ns, p (3,), v (3,),
+    s_w^2 (3,), s_vel)``: ``(horizontal, vertical, slope of the best onset (3,) m/s, its age s)``.
+    Onsets at fixes ``0..m-1`` (at least ``min_onset_age_s`` before the last fix)."""
+    t = np.array([f[0] for f in fixes], float) / NS
+    t = t - t[0]
+    m = len(fixes)
+    dts = np.diff(t)
+    vs = np.array([f[2] for f in fixes])
+    integral = np.vstack([np.zeros(3), np.cumsum(dts[:, None] * (vs[:-1] + vs[1:]) / 2.0, axis=0)])
+    d = np.array([f[1] for f in fixes]) - fixes[0][1] - integral
+    # trapezoid weights: V_i = sum_l C[i, l] u_l
+    C = np.zeros((m, m))
+    for i in range(1, m):
+        C[i, :i] += dts[:i] / 2.0
+        C[i, 1:i + 1] += dts[:i] / 2.0
+    s_vel = np.array([f[4] for f in fixes])
+    CV = (C * s_vel[None, :]) @ (C * s_vel[None, :]).T
+    corr = np.exp(-np.abs(t[:, None] - t[None, :]) / tau_s)
+    sw2 = np.array([f[3] for f in fixes])
+    onsets = [k for k in range(m - 1) if t[-1] - t[k] >= min_onset_age_s - 1e-9]
+    if not onsets:
+        return 0.0, 0.0, np.zeros(3), 0.0
+    H = np.maximum(t[:, None] - t[None, onsets], 0.0)  # (m, K)
+    T = np.zeros((3, len(onsets)))
+    A = np.zeros((3, len(onsets)))
+    for ax in range(3):
+        S = sigma_b_m[ax] ** 2 * corr + np.diag(sw2[:, ax]) + CV
+        L = np.linalg.cholesky(S)
+        Z = np.linalg.solve(L, np.column_stack([np.ones(m), d[:, ax], H]))
+        u = Z[:, 0] / np.linalg.norm(Z[:, 0])
+        y = Z[:, 1] - u * (u @ Z[:, 1])
+        Hh = Z[:, 2:] - np.outer(u, u @ Z[:, 2:])
+        hh = np.einsum("ik,ik->k", Hh, Hh)
+        hy = Hh.T @ y
+        T[ax] = hy ** 2 / hh
+        A[ax] = hy / hh
+    th = T[0] + T[1]
+    kh, kv = int(np.argmax(th)), int(np.argmax(T[2]))
+    stat_h, stat_v = float(th[kh]), float(T[2, kv])
+    k = kh if stat_h >= stat_v else kv
+    slope = A[:, k].copy()
+    return stat_h, stat_v, slope, float(t[-1] - t[onsets[k]])
+
+
 # --------------------------------------------------------------------------------------------
 # the bank of solutions
 # --------------------------------------------------------------------------------------------
@@ -609,6 +753,11 @@ class IntegrityMonitor:
             runway.frame, o.gnss_consistency_window_s, o.gnss_consistency_false_alert_probability,
             fo.gnss_bias_sigma_m if fo.gnss_bias else np.zeros(3), fo.gnss_bias_tau_s)
         self._gnss_ratio: tuple[float, int] = (0.0, 0)  # (ratio, arrival time of its fix)
+        self._ramp_test = GnssRampTest(
+            runway.frame, o.gnss_ramp_window_s,
+            fo.gnss_bias_sigma_m if fo.gnss_bias else np.zeros(3), fo.gnss_bias_tau_s,
+            (o.gnss_ramp_threshold_h, o.gnss_ramp_threshold_v))
+        self._ramp_ratio: tuple[float, int] = (0.0, 0)  # (max(h, v) ratio, arrival of its fix)
 
     # -- construction --------------------------------------------------------------------------
     def _make(self, excluded: frozenset[str], main: bool = False) -> Any:
@@ -651,6 +800,11 @@ class IntegrityMonitor:
             ratio = self._gnss_check.add(record)
             if ratio is not None:
                 self._gnss_ratio = (ratio, int(record.arrival_t_ns))
+        if (isinstance(record, GnssFix) and self.options.gnss_ramp_test
+                and "gnss" not in self.excluded):
+            hv = self._ramp_test.add_fix(record)
+            if hv is not None:
+                self._ramp_ratio = (max(hv), int(record.arrival_t_ns))
         pub = self.published
         if pub.accepts(record, owner):
             out.extend(self._published_outputs(pub.push(record)))
@@ -659,6 +813,8 @@ class IntegrityMonitor:
         for s in self.subs.values():
             if s.accepts(record, owner):
                 self._sub_outputs(s, s.push(record), out)
+        if owner == "ils" and "ils" in self.subs:
+            self._ils_checked(record, out)
         if isinstance(record, ImuSample):
             t = int(record.t_ns)
             if self._next_status_ns is None:
@@ -668,6 +824,22 @@ class IntegrityMonitor:
                 self._next_status_ns = (t // period + 1) * period
                 self._epoch(t, out)
         return out
+
+    def _ils_checked(self, record: Any, out: list[Any]) -> None:
+        """The published filter's own ILS beam checks (stuck value, windowed consistency:
+        ``fusion.factors.ils.IlsBeamMonitor``) reject a beam: that is the ILS's own test
+        failing, so the ILS is excluded from the whole bank at once. Left to the separation
+        tests instead, the sub-solutions that still fuse the faulty ILS separate from the
+        published one that rejects it: measured on a 0.02 DDM glideslope bias, 6 s of HPL alert
+        and a separation-only GNSS detection, with the ILS never excluded."""
+        beams = getattr(self.published.filt, "ils_rejected_beams", frozenset())
+        if not beams:
+            return
+        t = int(getattr(record, "arrival_t_ns", record.t_ns))
+        out.append(self._event(t, "fault_detected", "ils",
+                               f"the published filter's ILS beam checks reject {', '.join(sorted(beams))}",
+                               {"beams": sorted(beams)}))
+        self._exclude("ils", t, {"ils": 1.0}, {}, None, out)
 
     def finish(self) -> list[Any]:
         """End of data: the published solution's tail (sub-solutions' tails are dropped)."""
@@ -775,13 +947,26 @@ class IntegrityMonitor:
 
     def _ratios(self, t_ns: int) -> dict[str, tuple[float, float, int]]:
         """Innovation-test ratios of the published solution per sensor, with the GNSS
-        consistency test folded into ``gnss`` (its last fix, if it arrived within a second)."""
+        consistency test and the ramp GLR folded into ``gnss`` (their last fix, if it arrived
+        within a second; ``n`` -1 / -2 marks them)."""
         r = self.published.ratios(t_ns)
         ratio, arrival = self._gnss_ratio
         if "gnss" not in self.excluded and t_ns - arrival <= NS and ratio > r["gnss"][0]:
             _, res_m, span = self._gnss_check.last
             r["gnss"] = (ratio, float(np.linalg.norm(res_m)), -1)  # -1: this test, not NIS
+        ratio, arrival = self._ramp_ratio
+        if "gnss" not in self.excluded and t_ns - arrival <= NS and ratio > r["gnss"][0]:
+            _, _, slope, _ = self._ramp_test.last
+            r["gnss"] = (ratio, float(np.linalg.norm(slope)), -2)  # -2: the ramp GLR
         return r
+
+    def _gnss_internal(self, t_ns: int) -> float:
+        """Largest ratio of the GNSS-only tests (position-velocity consistency, ramp GLR) of a
+        fix that arrived within a second (0 after a GNSS exclusion)."""
+        if "gnss" in self.excluded:
+            return 0.0
+        return max((r for r, arrival in (self._gnss_ratio, self._ramp_ratio)
+                    if t_ns - arrival <= NS), default=0.0)
 
     def _evidence(self, t_ns: int, seps: dict[str, Separation],
                   ratios_pub: dict[str, tuple[float, float, int]]) -> dict[str, float]:
@@ -816,6 +1001,18 @@ class IntegrityMonitor:
             bad = r > 1.0
             if bad and s not in self._inconsistent:
                 self._inconsistent.add(s)
+                if n == -2:  # the GNSS ramp GLR (see _ratios)
+                    sh, sv, slope, age = self._ramp_test.last
+                    th = self._ramp_test.thresholds
+                    out.append(self._event(
+                        t_ns, "innovation_inconsistent", s,
+                        f"GNSS position leaves its velocity at {np.linalg.norm(slope):.2f} m/s "
+                        f"since {age:.1f} s (ramp GLR horizontal {sh:.1f} / {th[0]:g}, vertical "
+                        f"{sv:.1f} / {th[1]:g})",
+                        {"test": "gnss_ramp_glr", "slope_inN_mps": slope.tolist(), "onset_age_s": age,
+                         "statistic_h": sh, "statistic_v": sv, "threshold_h": th[0],
+                         "threshold_v": th[1], "ratio": r}))
+                    continue
                 if n < 0:  # the GNSS position-velocity consistency test (see _ratios)
                     ratio, res_m, span = self._gnss_check.last
                     out.append(self._event(
@@ -847,7 +1044,7 @@ class IntegrityMonitor:
             values.update(separation_m=sep.dx_m.tolist(), threshold_m=sep.threshold_m.tolist(),
                           separation_ratio=sep.ratio)
         how = (f"separation {sep.ratio:.2f} x threshold" if sep is not None and sep.ratio > 1 else
-               f"{'consistency' if ratios[worst][2] < 0 else 'innovation'} test ratio "
+               f"{({-1: 'consistency', -2: 'ramp GLR'}).get(ratios[worst][2], 'innovation')} test ratio "
                f"{ratios[worst][0]:.2f}")
         self._fault = {"sensor": worst, "t_ns": t_ns}
         out.append(self._event(t_ns, "fault_detected", worst,
@@ -869,6 +1066,12 @@ class IntegrityMonitor:
                 continue
             candidates[j] = evidence.get(j, 0.0)
         plausible = [j for j, e in candidates.items() if e > 1.0]
+        if len(plausible) > 1 and "gnss" in plausible and self._gnss_internal(t_ns) > 1.0:
+            # a test of the GNSS fixes against themselves (position against the receiver's
+            # velocity) failed: no other sensor's fault can set it off, so under one fault at a
+            # time it is the GNSS, and another candidate's separation is its consequence (or a
+            # sub-solution reset); an innovation failure of another sensor would be too
+            plausible = ["gnss"]
         why = ""
         if not plausible:
             why = "no consistent sub-solution explains the fault yet"

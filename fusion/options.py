@@ -20,6 +20,7 @@ A bad value raises :class:`~datasets.errors.ConfigError` naming the file and the
 from __future__ import annotations
 
 import enum
+import math
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Literal
@@ -137,6 +138,93 @@ class ImuNoise:
 
 
 @dataclass(frozen=True)
+class ImuMonitorOptions:
+    """IMU-fault monitoring (:mod:`fusion.imu_monitor`; TOML table ``[imu_monitor]``).
+
+    Attributes:
+        enabled: run the checks (default True).
+        stuck_samples: this many consecutive bit-identical gyro (or accelerometer) vectors is a
+            stuck sensor (default 20: 0.1 s at 200 Hz; a working sensor's noise never repeats
+            a float vector exactly); 0 switches the check off. Off anyway for a noiseless
+            simulation (metadata ``noise = false``).
+        gyro_range_radps, accel_range_mps2: the sensor's measuring range (defaults 34.9 rad/s =
+            2000 deg/s and 156.9 m/s^2 = 16 g, the common MEMS ranges).
+        saturation_fraction: an axis at or beyond this fraction of the range is saturated
+            (default 0.99).
+        saturation_samples: this many saturated samples in a row is a fault (default 5).
+        max_rate_radps: a rotation rate no aircraft of the approach classes holds (default 3.5
+            rad/s, 200 deg/s) ...
+        max_specific_force_mps2: ... nor a specific force (default 58.8 m/s^2, 6 g) ...
+        implausible_hold_s: ... for longer than this (default 1.0 s).
+        recovery_s: a faulty sensor is healthy again after passing every check this long
+            (default 2.0 s).
+        history_samples: healthy samples kept for the accelerometer's constant-force bridge
+            (default 200: 1 s at 200 Hz).
+        bridge_gyro_noise_density: gyro noise density while the gyro is bridged by the
+            zero-rate model, rad/s/sqrt(Hz) (default 0.05: an approach's attitude wanders by
+            ~0.05 rad in 1 s of turbulence).
+        bridge_gyro_bias_rw: gyro bias random walk while bridged, rad/s^2/sqrt(Hz) (default 1e-3).
+        bridge_accel_noise_density: accelerometer noise density while it is bridged by the
+            constant-force model, m/s^2/sqrt(Hz) (default 0.5).
+        bridge_accel_bias_rw: accelerometer bias random walk while bridged (default 1e-2).
+        bridge_gyro_bias_prior, bridge_accel_bias_prior: bias priors after the consequence
+            check declared the IMU faulty (its raw samples still integrated, the bias states
+            left free to absorb an offset): defaults 0.5 rad/s and 1.0 m/s^2.
+        consequence_window_s: window of the consequence check, s (default 2.0).
+        consequence_min_attempts: gated attempts an aid group needs in the window to count
+            (default 3).
+        consequence_reject_fraction: share of them rejected at the gate (default 0.5). Aids
+            fusing well do not veto the trip: baro and ILS do not see a yaw error.
+        consequence_min_groups: independent aid groups (GNSS, vision, baro, ILS) rejected
+            together that make the IMU the suspect (default 2; 0 switches the check off).
+        consequence_limit: re-initialisations by the consequence check within 30 s of one
+            another after which the IMU is declared faulty and its noise inflated as for a
+            bridge, for the rest of the run (default 2).
+    """
+
+    enabled: bool = True
+    stuck_samples: int = 20
+    gyro_range_radps: float = 34.9
+    accel_range_mps2: float = 156.9
+    saturation_fraction: float = 0.99
+    saturation_samples: int = 5
+    max_rate_radps: float = 3.5
+    max_specific_force_mps2: float = 58.8
+    implausible_hold_s: float = 1.0
+    recovery_s: float = 2.0
+    history_samples: int = 200
+    bridge_gyro_noise_density: float = 0.05
+    bridge_gyro_bias_rw: float = 1e-3
+    bridge_accel_noise_density: float = 0.5
+    bridge_accel_bias_rw: float = 1e-2
+    bridge_gyro_bias_prior: float = 0.5
+    bridge_accel_bias_prior: float = 1.0
+    consequence_window_s: float = 2.0
+    consequence_min_attempts: int = 3
+    consequence_reject_fraction: float = 0.5
+    consequence_min_groups: int = 2
+    consequence_limit: int = 2
+
+    def __post_init__(self) -> None:
+        for name in ("gyro_range_radps", "accel_range_mps2", "saturation_fraction", "max_rate_radps",
+                     "max_specific_force_mps2", "implausible_hold_s", "recovery_s",
+                     "bridge_gyro_noise_density", "bridge_gyro_bias_rw", "bridge_accel_noise_density",
+                     "bridge_accel_bias_rw", "bridge_gyro_bias_prior", "bridge_accel_bias_prior",
+                     "consequence_window_s", "consequence_reject_fraction"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"imu_monitor.{name} must be > 0")
+        for name in ("stuck_samples", "saturation_samples", "consequence_min_attempts",
+                     "consequence_min_groups", "consequence_limit"):
+            if not 0 <= getattr(self, name) <= 1_000_000:
+                raise ValueError(f"imu_monitor.{name} must be within [0, 1e6]")
+        if not 1 <= self.history_samples <= 1_000_000:
+            raise ValueError("imu_monitor.history_samples must be within [1, 1e6]")
+        if self.saturation_fraction > 1 or self.consequence_reject_fraction > 1:
+            raise ValueError("imu_monitor fractions must be <= 1")
+
+
+@dataclass(frozen=True)
 class FusionOptions:
     """Settings of :class:`fusion.filter.NavigationFilter`.
 
@@ -205,10 +293,11 @@ class FusionOptions:
             (``fusion.graph.relinearize_thresholds``: 1 = pose 0.02 rad / 1 m, ...).
         marginalise_every_s: the smoother's key timestamps are rounded down to multiples of
             this, so GTSAM marginalises old nodes in blocks once per period instead of at every
-            update (each marginalisation re-eliminates the whole window).
-            0.5 s: the GTSAM window is then 2.5-3.5 s of nodes instead of 3-4 s with 1 s, and
-            the marginalising update (the p99 of the update time) is shorter (measured p99
-            11-12 ms against 17-20 ms, same total); 0.2 s costs more in total.
+            update. 0.5 s: the GTSAM window is then 2.5-3.5 s of nodes instead of 3-4 s with
+            1 s. (Chosen when each marginalisation re-eliminated the whole window, GTSAM's
+            ``IncrementalFixedLagSmoother``: p99 11-12 ms against 17-20 ms with 1 s; with
+            ``fusion.graph.FixedLagIsam2`` a marginalisation re-eliminates nothing, so the block
+            only sets the window's length and the marginalisation step's rhythm.)
         covariance_period_s: how often the marginal covariance of the newest node (used by the
             gates) is recomputed, s.
         linearize_once: once the newest marginal is within ``linearize_once_rotation_sigma_deg``
@@ -223,6 +312,21 @@ class FusionOptions:
         smoothed_covariance_period_s: compute the marginal pose/velocity covariances of the grid
             nodes on multiples of this period as they leave the window (for NEES; ~1 ms per
             node); 0 switches it off.
+        imu_monitor: :class:`ImuMonitorOptions` (IMU-fault detection, ``fusion.imu_monitor``).
+        ils_stuck_samples, ils_stuck_min_s: an ILS beam whose DDM repeats bit-identically for
+            at least this many samples spanning at least this long is stuck (a frozen receiver
+            output) and rejected (``stuck_value``) until it changes (defaults 10 samples and
+            0.9 s: 1 s at 10 Hz; a live beam's noise never repeats a float exactly); 0 samples
+            switches the check off.
+        ils_consistency_window: windowed consistency test of each ILS beam: the sum of the
+            last this many normalised innovations squared (every attempt with an innovation)
+            is tested against chi-square(window) (default 20: 2 s at 10 Hz; 0 switches it off).
+            Beam bends and other correlated errors make the innovations non-white long before
+            a single one fails the 5-sigma gate.
+        ils_consistency_tail: the beam is declared inconsistent (rejected, ``inconsistent``)
+            when that sum exceeds the chi-square quantile of this upper tail (default 1e-3) ...
+        ils_readmit_tail: ... and readmitted once a whole window since then stays below the
+            quantile of this tail (default 0.05).
     """
 
     lag_s: float = 2.0
@@ -272,6 +376,12 @@ class FusionOptions:
     linearize_once: bool = True
     linearize_once_rotation_sigma_deg: float = 3.0
     linearize_once_position_sigma_m: float = 5.0
+    imu_monitor: ImuMonitorOptions = field(default_factory=ImuMonitorOptions)
+    ils_stuck_samples: int = 10
+    ils_stuck_min_s: float = 0.9
+    ils_consistency_window: int = 20
+    ils_consistency_tail: float = 1e-3
+    ils_readmit_tail: float = 0.05
 
     def __post_init__(self) -> None:
         if not 0.2 <= self.lag_s <= 60.0:
@@ -296,6 +406,12 @@ class FusionOptions:
                      "linearize_once_position_sigma_m", "covariance_period_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0")
+        if not (0 <= self.ils_stuck_samples <= 100_000 and 0 <= self.ils_consistency_window <= 100_000):
+            raise ValueError("ils_stuck_samples and ils_consistency_window must be within [0, 1e5]")
+        if not self.ils_stuck_min_s >= 0:
+            raise ValueError("ils_stuck_min_s must be >= 0")
+        if not (0 < self.ils_consistency_tail < self.ils_readmit_tail < 1):
+            raise ValueError("need 0 < ils_consistency_tail < ils_readmit_tail < 1")
 
     @property
     def gnss_bias_sigma_m(self) -> "np.ndarray":
@@ -371,6 +487,31 @@ class _Imu(config.Schema):
     integration_sigma: float = pydantic.Field(1e-4, gt=0, le=1, allow_inf_nan=False)
 
 
+class _ImuMonitor(config.Schema):
+    enabled: bool = True
+    stuck_samples: int = pydantic.Field(20, ge=0, le=1_000_000)
+    gyro_range_radps: Pos = 34.9  # type: ignore[valid-type]
+    accel_range_mps2: Pos = 156.9  # type: ignore[valid-type]
+    saturation_fraction: float = pydantic.Field(0.99, gt=0, le=1, allow_inf_nan=False)
+    saturation_samples: int = pydantic.Field(5, ge=0, le=1_000_000)
+    max_rate_radps: Pos = 3.5  # type: ignore[valid-type]
+    max_specific_force_mps2: Pos = 58.8  # type: ignore[valid-type]
+    implausible_hold_s: Pos = 1.0  # type: ignore[valid-type]
+    recovery_s: Pos = 2.0  # type: ignore[valid-type]
+    history_samples: int = pydantic.Field(200, ge=1, le=1_000_000)
+    bridge_gyro_noise_density: Pos = 0.05  # type: ignore[valid-type]
+    bridge_gyro_bias_rw: Pos = 1e-3  # type: ignore[valid-type]
+    bridge_accel_noise_density: Pos = 0.5  # type: ignore[valid-type]
+    bridge_accel_bias_rw: Pos = 1e-2  # type: ignore[valid-type]
+    bridge_gyro_bias_prior: Pos = 0.5  # type: ignore[valid-type]
+    bridge_accel_bias_prior: Pos = 1.0  # type: ignore[valid-type]
+    consequence_window_s: Pos = 2.0  # type: ignore[valid-type]
+    consequence_min_attempts: int = pydantic.Field(3, ge=0, le=1_000_000)
+    consequence_reject_fraction: float = pydantic.Field(0.5, gt=0, le=1, allow_inf_nan=False)
+    consequence_min_groups: int = pydantic.Field(2, ge=0, le=1_000_000)
+    consequence_limit: int = pydantic.Field(2, ge=0, le=1_000_000)
+
+
 class _Fusion(config.Schema):
     lag_s: float = pydantic.Field(2.0, ge=0.2, le=60, allow_inf_nan=False)
     node_spacing_s: float = pydantic.Field(0.2, ge=0.005, le=30, allow_inf_nan=False)
@@ -419,6 +560,12 @@ class _Fusion(config.Schema):
     linearize_once: bool = True
     linearize_once_rotation_sigma_deg: float = pydantic.Field(3.0, gt=0, le=180, allow_inf_nan=False)
     linearize_once_position_sigma_m: float = pydantic.Field(5.0, gt=0, le=1e4, allow_inf_nan=False)
+    imu_monitor: _ImuMonitor = _ImuMonitor()
+    ils_stuck_samples: int = pydantic.Field(10, ge=0, le=100_000)
+    ils_stuck_min_s: float = pydantic.Field(0.9, ge=0, le=3600, allow_inf_nan=False)
+    ils_consistency_window: int = pydantic.Field(20, ge=0, le=100_000)
+    ils_consistency_tail: float = pydantic.Field(1e-3, gt=0, lt=1, allow_inf_nan=False)
+    ils_readmit_tail: float = pydantic.Field(0.05, gt=0, lt=1, allow_inf_nan=False)
 
 
 def _sensor(s: _Sensor) -> SensorFusion:
@@ -463,6 +610,10 @@ def load_fusion_options(path: str | Path) -> FusionOptions:
             linearize_once=s.linearize_once,
             linearize_once_rotation_sigma_deg=s.linearize_once_rotation_sigma_deg,
             linearize_once_position_sigma_m=s.linearize_once_position_sigma_m,
+            imu_monitor=ImuMonitorOptions(**s.imu_monitor.model_dump()),
+            ils_stuck_samples=s.ils_stuck_samples, ils_stuck_min_s=s.ils_stuck_min_s,
+            ils_consistency_window=s.ils_consistency_window,
+            ils_consistency_tail=s.ils_consistency_tail, ils_readmit_tail=s.ils_readmit_tail,
         )
     except ValueError as exc:  # cross-field checks (node spacing vs lag, ...)
         text = str(exc)

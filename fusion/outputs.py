@@ -51,6 +51,9 @@ class Reason(str, enum.Enum):
     TIME_BACKWARDS = "imu_time_backwards"
     IMU_DUPLICATE = "imu_duplicate"
     IMU_ABSURD = "imu_absurd_value"
+    IMU_FAULT = "imu_fault"  #: the IMU sensor is declared faulty: the sample was bridged (fusion.imu_monitor)
+    STUCK = "stuck_value"  #: the value repeats bit-identically (a frozen output, e.g. an ILS beam)
+    INCONSISTENT = "inconsistent"  #: the sensor's windowed innovation test failed (not white)
 
 
 def _jsonable(value: Any) -> Any:

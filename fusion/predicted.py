@@ -157,51 +157,49 @@ def predicted_nav_model(offset: ImuOffset, model: NavModel, R_a: F64, p_a: F64, 
     return np.atleast_1d(np.asarray(h, float)), jac
 
 
-def predicted_nav_factor(x_key: int, v_key: int, b_key: int, s_key: int | None, offset: ImuOffset,
-                         model: NavModel, z: F64, noise: gtsam.noiseModel.Base) -> gtsam.NonlinearFactor:
-    """``h(X_m, V_m(X_a, V_a, B_a)[, S_a]) - z`` (:func:`predicted_nav_model`) as a
-    ``gtsam.CustomFactor`` on the anchor's keys; ``s_key`` an additive sensor-error state."""
+def _anchor_factor(x_key: int, v_key: int, b_key: int, s_key: int | None, offset: ImuOffset,
+                   model: PoseModel | NavModel, z: F64, noise: gtsam.noiseModel.Base,
+                   nav: bool) -> gtsam.NonlinearFactor:
+    """``h - z`` of one predicted measurement as a ``gtsam.CustomFactor`` on the anchor's keys
+    ``X_a, V_a, B_a`` and the optional additive state ``s_key``: a :data:`PoseModel` through
+    :func:`predicted_model` (``s`` the scalar bias) or, with ``nav``, a :data:`NavModel`
+    through :func:`predicted_nav_model` (``s`` a vector)."""
     z = np.atleast_1d(np.asarray(z, float))
     keys = [x_key, v_key, b_key] + ([s_key] if s_key is not None else [])
+    evaluate = predicted_nav_model if nav else predicted_model
+    s_jac = "s" if nav else "z"
 
     def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
         pose = values.atPose3(keys[0])
-        s = values.atVector(keys[3]) if s_key is not None else None
-        h, jac = predicted_nav_model(offset, model, pose.rotation().matrix(),
-                                     np.asarray(pose.translation()), values.atVector(keys[1]),
-                                     values.atConstantBias(keys[2]).accelerometer(), s)
+        if s_key is None:
+            s = None if nav else 0.0
+        else:
+            s = values.atVector(keys[3])
+            s = s if nav else float(s[0])
+        h, jac = evaluate(offset, model, pose.rotation().matrix(), np.asarray(pose.translation()),
+                          values.atVector(keys[1]), values.atConstantBias(keys[2]).accelerometer(), s)
         if jacobians is not None:
             jacobians[0] = jac["x"]
             jacobians[1] = jac["v"]
             jacobians[2] = jac["b"]
             if s_key is not None:
-                jacobians[3] = jac["s"]
+                jacobians[3] = jac[s_jac]
         return h - z
 
     return gtsam.CustomFactor(noise, keys, error)
+
+
+def predicted_nav_factor(x_key: int, v_key: int, b_key: int, s_key: int | None, offset: ImuOffset,
+                         model: NavModel, z: F64, noise: gtsam.noiseModel.Base) -> gtsam.NonlinearFactor:
+    """``h(X_m, V_m(X_a, V_a, B_a)[, S_a]) - z`` (:func:`predicted_nav_model`) as a
+    ``gtsam.CustomFactor`` on the anchor's keys; ``s_key`` an additive sensor-error state."""
+    return _anchor_factor(x_key, v_key, b_key, s_key, offset, model, z, noise, nav=True)
 
 
 def predicted_factor(x_key: int, v_key: int, b_key: int, z_key: int | None, offset: ImuOffset,
                      model: PoseModel, z: F64, noise: gtsam.noiseModel.Base) -> gtsam.NonlinearFactor:
     """``h(X_m(X_a, V_a, B_a)[, Z_a]) - z`` as a ``gtsam.CustomFactor`` on the anchor's keys."""
-    z = np.atleast_1d(np.asarray(z, float))
-    keys = [x_key, v_key, b_key] + ([z_key] if z_key is not None else [])
-
-    def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
-        pose = values.atPose3(keys[0])
-        zb = float(values.atVector(keys[3])[0]) if z_key is not None else 0.0
-        h, jac = predicted_model(offset, model, pose.rotation().matrix(),
-                                 np.asarray(pose.translation()), values.atVector(keys[1]),
-                                 values.atConstantBias(keys[2]).accelerometer(), zb)
-        if jacobians is not None:
-            jacobians[0] = jac["x"]
-            jacobians[1] = jac["v"]
-            jacobians[2] = jac["b"]
-            if z_key is not None:
-                jacobians[3] = jac["z"]
-        return h - z
-
-    return gtsam.CustomFactor(noise, keys, error)
+    return _anchor_factor(x_key, v_key, b_key, z_key, offset, model, z, noise, nav=False)
 
 
 @dataclass(frozen=True, eq=False)
@@ -230,11 +228,8 @@ class PredictedTerm:
         return not self.nav and n.dim() == 1 and not isinstance(n, gtsam.noiseModel.Robust)
 
     def factor(self) -> gtsam.NonlinearFactor:
-        if self.nav:
-            return predicted_nav_factor(self.x_key, self.v_key, self.b_key, self.z_key,
-                                        self.offset, self.model, self.z, self.noise)
-        return predicted_factor(self.x_key, self.v_key, self.b_key, self.z_key, self.offset,
-                                self.model, self.z, self.noise)
+        return _anchor_factor(self.x_key, self.v_key, self.b_key, self.z_key, self.offset,
+                              self.model, self.z, self.noise, self.nav)
 
 
 def predicted_group_factor(terms: list[PredictedTerm]) -> gtsam.NonlinearFactor:

@@ -107,6 +107,12 @@ class ImuBuffer:
         """True when the IMU is known over ``[oldest, t_ns]`` (a sample at or after ``t_ns``)."""
         return bool(self._t) and self._t[-1] >= t_ns and self._t[0] <= t_ns
 
+    def starts_at(self, t_ns: int) -> bool:
+        """A buffered sample starts exactly at ``t_ns`` (a preintegration that ends there can be
+        continued piece by piece and stays bitwise the one computed in one go)."""
+        i = bisect.bisect_left(self._t, t_ns)
+        return i < len(self._t) and self._t[i] == t_ns
+
     def sample_at(self, t_ns: int) -> tuple[np.ndarray, np.ndarray]:
         """(f, omega) of the sample holding at ``t_ns``."""
         i = bisect.bisect_right(self._t, t_ns) - 1

@@ -569,7 +569,8 @@ def clock_cases() -> Iterator[Case]:
 
 def imu_fault_cases() -> Iterator[Case]:
     """An IMU giving plausible garbage (inside the absurd-value bounds) from 6 s on: input
-    validation cannot catch it; it needs IMU-fault detection (an open finding)."""
+    validation cannot catch it; the IMU monitor (``fusion.imu_monitor``) does: stuck, bridged,
+    re-initialised from the aids."""
     yield _filter_case("filter: IMU stuck at a plausible wrong rate", "gyro stuck at 30 rad/s",
                        _span(ImuSample, 6.0, 100.0, _set_all("omega_BinB_radps", 30.0)),
                        (ImuSample,))

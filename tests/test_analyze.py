@@ -299,3 +299,20 @@ def test_replay_integrity_needs_the_graph_estimator(tmp_path, capsys):
                  "--estimator", "ekf"]) == 2
     err = capsys.readouterr().err
     assert "--integrity" in err and "not with --estimator ekf" in err and "Traceback" not in err
+
+
+def test_a_small_uavs_log_raises_the_imu_monitors_rate_bound_unless_configured():
+    from dataclasses import replace
+
+    from fusion.options import FusionOptions, ImuMonitorOptions
+    from runwaynav.commands.replay import options_for_log
+
+    base = FusionOptions()
+    opts, notes = options_for_log(base, {"imu_grade": "consumer"})
+    assert opts.imu_monitor.max_rate_radps == base.imu_monitor.gyro_range_radps
+    assert any("IMU monitor" in n for n in notes)
+    opts, _ = options_for_log(base, {})  # a simulation / unknown IMU: the approach class
+    assert opts.imu_monitor.max_rate_radps == ImuMonitorOptions.max_rate_radps
+    mine = replace(base, imu_monitor=replace(base.imu_monitor, max_rate_radps=8.0))
+    opts, _ = options_for_log(mine, {"imu_grade": "consumer"})
+    assert opts.imu_monitor.max_rate_radps == 8.0

@@ -338,3 +338,24 @@ def test_unreported_gnss_accuracy_takes_the_defaults_and_far_fixes_are_rejected(
     far_status = [by_time[("gnss", r.t_ns)] for r in fixes[7::10]]
     assert far_status and all(not s.fused and s.reason == Reason.BAD_VALUE.value
                               and "from the runway" in s.detail for s in far_status)
+
+
+def test_ekf_ils_beam_checks_keep_the_covariance_honest_under_beam_bends():
+    # was: NEES mean 17.3 (0.51 of the states inside the 95 % band) under the ils-beam-bends
+    # fault model; the windowed consistency test of each beam (fusion.factors.ils) rejects it
+    from faults import apply_faults, context_for_simulation
+    from fusion import evaluation
+    from fuzz import corpus
+    from fuzz.targets import approach
+
+    nom = corpus.nominal()
+    faults = dict(corpus.fault_scenarios())["ils-beam-bends"]
+    stream = apply_faults(nom.records, faults, context_for_simulation(nom.result))
+    _, sc, meta = approach()
+    f = EkfFilter(FusionOptions(), sc.runway, meta, {c.camera.name: c.camera for c in sc.cameras})
+    outs = [o for r in stream for o in f.push(r)] + f.finish()
+    events = [o for o in outs if isinstance(o, FilterEvent) and o.kind == "ils_consistency"]
+    assert any("inconsistent" in e.message for e in events)
+    assert f.counts["ils_glideslope"]["rejected"].get("inconsistent", 0) > 50
+    nees = evaluation.pose_nees([o for o in outs if isinstance(o, SmoothedState)], nom.truth)
+    assert len(nees) > 50 and np.mean(nees) < 8.0

@@ -172,6 +172,12 @@ def test_builtin_campaigns(tmp_path):
     runs = gnss.runs()
     assert len(runs) == len(gnss.scenarios) * 2 * len(gnss.seeds)
     assert {r.scenario for r in runs} >= {"gnss-loss", "sbas-loss"}
+    # issue 6's exclusion target: step, horizontal and vertical ramp, two onsets, 10 seeds
+    ramps = load_campaign("gnss-ramp-step").runs()
+    assert len(ramps) == 60 and {r.scenario for r in ramps} == {"gnss-step", "gnss-ramp",
+                                                                 "gnss-ramp-vertical"}
+    down = load_fault_scenario("gnss-ramp-vertical").faults[0]
+    assert isinstance(down, models.GnssRamp) and down.rate_inN_mps == (0.0, 0.0, 0.5)
 
 
 def test_campaign_expansion_order_and_sweeps(tmp_path):

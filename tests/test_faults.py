@@ -260,3 +260,25 @@ def test_load_faults_file(tmp_path):
     g.write_text('[[faults]]\ntype = "gnss.step"\n')
     with pytest.raises(ConfigError, match="faults"):
         load_faults(g)
+
+
+def test_glr_calibration_reproduces_the_simulated_fixes_and_its_tail_fit():
+    """faults.glr_calibration computes the ramp test's nominal statistics on the GNSS fixes
+    alone: they must be the fixes of the full simulation of the same seed."""
+    from scipy import stats
+
+    from faults import glr_calibration as gc
+
+    sc = replace(load_scenario("septfonds-wide"), start_distance_m=450.0)
+    full = _fixes(simulate(sc, seed=7).records)
+    _, _, alone = gc.gnss_fixes("septfonds-wide", 7, 450.0)
+    assert len(alone) == len(full) > 50
+    assert all(a == b for a, b in zip(alone, full))
+    # the tail model: maxima drawn from it give back N_eff and the threshold's exceedance rate
+    rng = np.random.default_rng(5)
+    n_eff, k = 400.0, 1
+    u = rng.random(4000)  # P(max <= x) = exp(-N Q(x))  ->  Q(x) = -ln(u) / N
+    maxima = stats.chi2.isf(-np.log(u) / n_eff, k)
+    assert gc.tail_fit(maxima, k, 0.95) == pytest.approx(n_eff, rel=0.25)
+    thr = gc.threshold(n_eff, k, 0.05)
+    assert np.mean(maxima > thr) == pytest.approx(0.05, abs=0.015)

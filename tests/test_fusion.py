@@ -624,3 +624,155 @@ def test_stacked_predicted_factor_equals_one_factor_per_term():
         H2, g2 = singles.linearize(vals).hessian(ordering)
         np.testing.assert_allclose(H1, H2, rtol=1e-9, atol=1e-9 * np.abs(H2).max())
         np.testing.assert_allclose(g1, g2, rtol=1e-9, atol=1e-9 * np.abs(g2).max())
+
+
+def _toy_thresholds():
+    return {"a": np.array([0.5, 0.5]), "q": np.array([np.inf])}
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_fixed_lag_isam2_equals_the_batch_solution_of_a_linear_chain(seed):
+    """``FixedLagIsam2`` (time-ordered elimination, ``marginalizeLeaves`` without
+    re-elimination) on a linear-Gaussian chain: nodes of two keys (``a`` Vector2, ``q``
+    Vector1), random walks between consecutive nodes, measurements on nodes up to four steps
+    old, nodes inserted between committed ones (the interval factors removed and replaced:
+    the splits of ``fusion.timeline``), marginalisation every update. Marginalisation is exact
+    for a linear model, so the estimates and marginal covariances of the keys still in the
+    window equal the batch solution of every factor ever added; no update breaks the
+    ordering invariant (``OrderingError``)."""
+    from fusion.graph import FixedLagIsam2
+
+    rng = np.random.default_rng(seed)
+    th = _toy_thresholds()
+    p = gtsam.ISAM2Params()
+    m = gtsam.ISAM2ThresholdMap()
+    for c, v in th.items():
+        m.insert((c, v))
+    p.setRelinearizeThreshold(m)
+    p.relinearizeSkip = 3
+    p.setFactorization("QR")
+    p.findUnusedFactorSlots = True
+    sm = FixedLagIsam2(1.0, p, th)
+    A = lambda i: gtsam.symbol("a", i)  # noqa: E731
+    Q = lambda i: gtsam.symbol("q", i)  # noqa: E731
+    walk2, walk1 = gtsam.noiseModel.Isotropic.Sigma(2, 0.3), gtsam.noiseModel.Isotropic.Sigma(1, 0.2)
+    meas2, meas1 = gtsam.noiseModel.Isotropic.Sigma(2, 0.5), gtsam.noiseModel.Isotropic.Sigma(1, 0.4)
+    everything = gtsam.NonlinearFactorGraph()  # every factor ever added, removals undone
+    removed: set[int] = set()  # indices in `everything` of removed factors
+    nodes: list[tuple[int, int]] = []  # (time ns, index), time order
+    slots: dict[tuple[int, int], tuple[int, int, list[int]]] = {}  # interval -> (everything idx, n, slots)
+    counter = 0
+
+    def between(i, j, dt):
+        return [gtsam.BetweenFactorVector(A(i), A(j), np.zeros(2), gtsam.noiseModel.Isotropic.Sigma(2, 0.3 * dt ** 0.5)),
+                gtsam.BetweenFactorVector(Q(i), Q(j), np.zeros(1), gtsam.noiseModel.Isotropic.Sigma(1, 0.2 * dt ** 0.5))]
+
+    def commit(factors, new_nodes, removals, interval_keys):
+        g, v = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        stamps, times = {}, {}
+        for f in factors:
+            g.add(f)
+        for t, i in new_nodes:
+            v.insert(A(i), rng.normal(size=2))
+            v.insert(Q(i), rng.normal(size=1))
+            for k in (A(i), Q(i)):
+                stamps[k] = t / NS
+                times[k] = t
+        first = everything.size()
+        for f in factors:
+            everything.add(f)
+        sm.update(g, v, stamps, removals, times)
+        new_slots = list(sm.getISAM2Result().getNewFactorsIndices())
+        for iv, (off, n) in interval_keys.items():
+            slots[iv] = (first + off, n, new_slots[off:off + n])
+
+    # first node with a prior
+    nodes.append((0, counter))
+    commit([gtsam.PriorFactorVector(A(0), np.zeros(2), meas2), gtsam.PriorFactorVector(Q(0), np.zeros(1), meas1)],
+           [(0, 0)], [], {})
+    counter += 1
+    for step in range(1, 60):
+        t = step * 100_000_000
+        factors, new_nodes, removals, ivk = [], [], [], {}
+        if step % 5 == 0 and len(nodes) >= 3:  # a node between the two before the newest
+            (ta, ia), (tb, ib) = nodes[-3], nodes[-2]
+            tm = (ta + tb) // 2
+            off_e, n, old_slots = slots.pop((ia, ib))
+            removals += old_slots
+            removed.update(range(off_e, off_e + n))
+            im = counter
+            counter += 1
+            nodes.insert(len(nodes) - 2, (tm, im))
+            new_nodes.append((tm, im))
+            ivk[(ia, im)] = (len(factors), 2)
+            factors += between(ia, im, (tm - ta) / NS)
+            ivk[(im, ib)] = (len(factors), 2)
+            factors += between(im, ib, (tb - tm) / NS)
+        tp, ip = nodes[-1]
+        i = counter
+        counter += 1
+        nodes.append((t, i))
+        new_nodes.append((t, i))
+        ivk[(ip, i)] = (len(factors), 2)
+        factors += between(ip, i, (t - tp) / NS)
+        # measurements on a node up to four steps old (late arrivals)
+        tk, ik = nodes[-1 - int(rng.integers(0, min(4, len(nodes) - 1) + 1))]
+        factors.append(gtsam.PriorFactorVector(A(ik), rng.normal(size=2) * 3, meas2))
+        factors.append(gtsam.PriorFactorVector(Q(ik), rng.normal(size=1) * 3, meas1))
+        commit(factors, new_nodes, removals, ivk)
+        window = set(sm.timestamps())
+        nodes = [(tn, jn) for tn, jn in nodes if A(jn) in window]
+        slots = {iv: s for iv, s in slots.items() if A(iv[0]) in window and A(iv[1]) in window}
+    assert sm.marginalised > 50
+    batch_graph = gtsam.NonlinearFactorGraph()
+    init = gtsam.Values()
+    for k in range(everything.size()):
+        if k not in removed:
+            batch_graph.add(everything.at(k))
+    for key in batch_graph.keyVector():
+        init.insert(key, np.zeros(gtsam.symbolChr(key) == ord("a") and 2 or 1))
+    lin = batch_graph.linearize(init)
+    batch = lin.optimize()
+    best = sm.getISAM2().calculateBestEstimate()  # full back-substitution (no wildfire threshold)
+    for _, j in nodes:
+        for key in (A(j), Q(j)):
+            np.testing.assert_allclose(best.atVector(key), batch.at(key), atol=1e-8)
+    marg = gtsam.Marginals(lin, batch)
+    for _, j in nodes[:2] + nodes[-2:]:
+        np.testing.assert_allclose(sm.marginalCovariance(A(j)), marg.marginalCovariance(A(j)), rtol=1e-7, atol=1e-12)
+
+
+def test_leaving_node_covariance_equals_the_isam2_marginal(noiseless):
+    """``SmootherGraph.pose_vel_covariance`` (the linearised window, every other variable
+    eliminated) gives ISAM2's own ``marginalCovariance`` of the pose and velocity."""
+    _, f, _ = noiseless
+    g = f.graph
+    nodes = [n for n in f.timeline.nodes if n.committed]
+    assert len(nodes) > 5
+    for n in (nodes[0], nodes[len(nodes) // 2], nodes[-1]):
+        P, Pv = g.pose_vel_covariance(n)
+        np.testing.assert_allclose(P, g.smoother.marginalCovariance(X(n.index)), rtol=1e-6,
+                                   atol=1e-9 * np.abs(P).max())
+        np.testing.assert_allclose(Pv, g.smoother.marginalCovariance(V(n.index)), rtol=1e-6,
+                                   atol=1e-9 * np.abs(Pv).max())
+
+
+def test_cached_preintegration_is_bitwise_the_one_from_scratch(noiseless):
+    """``SmootherGraph.preintegrate`` continues a cached preintegration when the span grows
+    from an IMU sample start (the same integration steps) and returns it again for the same
+    span: the deltas equal a preintegration from scratch exactly."""
+    _, f, _ = noiseless
+    g, tl = f.graph, f.timeline
+    t0 = tl.nodes[0].t_ns
+    bias = gtsam.imuBias.ConstantBias(np.array([0.01, -0.02, 0.03]), np.array([1e-4, 2e-4, -1e-4]))
+    g._pim_cache.clear()
+    ends = [t0 + 40_000_000, t0 + 40_000_000, t0 + 85_000_000, t0 + 123_456_789, t0 + 150_000_000]
+    for t1 in ends:
+        cached = g.preintegrate(tl, t0, t1, bias)
+        fresh = gtsam.PreintegratedCombinedMeasurements(g.params, bias)
+        for fm, w, dt in tl.imu.segment(t0, t1):
+            fresh.integrateMeasurement(fm, w, dt)
+        assert cached.deltaTij() == fresh.deltaTij()
+        assert np.array_equal(cached.deltaPij(), fresh.deltaPij())
+        assert np.array_equal(cached.deltaVij(), fresh.deltaVij())
+        assert np.array_equal(cached.deltaRij().matrix(), fresh.deltaRij().matrix())

@@ -20,9 +20,9 @@ from faults.context import context_for_simulation
 from faults.models import BaroStep, BeamBends, GnssRamp, GnssStep, IlsBias, Window, apply_faults
 from fusion import evaluation
 from fusion.integrity import (
-    ALERT_LIMITS, EXCLUDED_REASON, GnssConsistency, InnovationWindow, IntegrityMonitor,
-    IntegrityOptions, coefficients, load_integrity_options, position_in_runway,
-    protection_levels, separation,
+    ALERT_LIMITS, EXCLUDED_REASON, GnssConsistency, GnssRampTest, InnovationWindow,
+    IntegrityMonitor, IntegrityOptions, coefficients, load_integrity_options, position_in_runway,
+    protection_levels, ramp_glr, separation,
 )
 from fusion.options import FusionOptions
 from fusion.outputs import (
@@ -178,6 +178,87 @@ def test_gnss_consistency_against_a_closed_form():
     # unusable fixes are skipped, a gap restarts the chain
     assert g.add(_fix(frame, 1.0, p0, v)) is None  # older than the newest
     assert g.add(_fix(frame, 3.0, p0 + v * 3.0, v)) is None  # after a 1.8 s gap: first of a chain
+
+
+def _glr_fixes(t_s, d_m, sw2=(0.01, 0.01, 0.0161), s_vel=0.05, v=(30.0, -1.0, 1.5)):
+    """Fixes for ramp_glr with the residual d (rows per fix): p = v t + d, velocity v."""
+    v = np.asarray(v, float)
+    return [(int(round(t * NS)), v * t + np.asarray(d, float), v, np.asarray(sw2, float), s_vel)
+            for t, d in zip(t_s, d_m)]
+
+
+def test_ramp_glr_is_least_squares_with_white_noise():
+    """Without the correlated error and (almost) without velocity noise the GLR of onset k is
+    the ordinary least-squares t statistic of the slope of [1, max(t - t_k, 0)]."""
+    rng = np.random.default_rng(3)
+    t = 0.2 * np.arange(16)
+    d = rng.standard_normal((16, 3)) * 0.1
+    d[9:, 2] += 0.4 * (t[9:] - t[8])  # a vertical ramp from fix 8
+    fx = _glr_fixes(t, d, sw2=(0.01, 0.01, 0.01), s_vel=1e-9)
+    sh, sv, slope, age = ramp_glr(fx, np.zeros(3), 120.0)
+    best = []
+    for ax in range(3):
+        ts = []
+        for k in range(15):
+            X = np.column_stack([np.ones(16), np.maximum(t - t[k], 0.0)])
+            coef = np.linalg.lstsq(X, d[:, ax] - d[0, ax], rcond=None)[0]
+            ts.append(coef[1] ** 2 / (0.01 * np.linalg.inv(X.T @ X)[1, 1]))
+        best.append(ts)
+    best = np.array(best)
+    assert sv == pytest.approx(best[2].max(), rel=1e-6)
+    assert sh == pytest.approx((best[0] + best[1]).max(), rel=1e-6)
+    k = int(np.argmax(best[2]))
+    assert age == pytest.approx(t[-1] - t[k]) and 6 <= k <= 10
+    assert slope[2] == pytest.approx(0.4, abs=0.1)
+
+
+def test_ramp_glr_is_chi_square_under_its_noise_model():
+    """Monte Carlo of the model (Gauss-Markov receiver error, white noise, white velocity noise
+    integrated by the trapezoid): the statistic of one onset is chi2_2 (horizontal) and chi2_1
+    (vertical); a test that ignores the correlated error would be far above (checked too)."""
+    rng = np.random.default_rng(11)
+    sb, tau, sw, s_vel, n = np.array([0.5, 0.5, 0.8]), 120.0, 0.1, 0.05, 30
+    t = 0.2 * np.arange(n)
+    phi = math.exp(-0.2 / tau)
+    hs, vs, naive = [], [], []
+    for _ in range(400):
+        g = np.zeros((n, 3))
+        g[0] = rng.standard_normal(3) * sb
+        for i in range(1, n):
+            g[i] = phi * g[i - 1] + rng.standard_normal(3) * sb * math.sqrt(1 - phi * phi)
+        e = g + rng.standard_normal((n, 3)) * sw
+        u = rng.standard_normal((n, 3)) * s_vel
+        V = np.vstack([np.zeros(3), np.cumsum(0.2 * (u[:-1] + u[1:]) / 2, axis=0)])
+        d = e - e[0] - V
+        fx = [(int(round(ti * NS)), di, ui, np.full(3, sw ** 2), s_vel) for ti, di, ui in zip(t, d, u)]
+        sh, sv, _, _ = ramp_glr(fx, sb, tau, min_onset_age_s=t[-1] - t[n // 2])  # onsets 0..n/2
+        hs.append(sh)
+        vs.append(sv)
+        naive.append(ramp_glr(fx, np.zeros(3), tau, min_onset_age_s=t[-1] - t[n // 2])[1])
+    # max over 16 correlated onsets: above the single-onset means (2, 1), well below a
+    # union bound's tail
+    from scipy import stats
+    assert 2.0 < np.mean(hs) < 8.0 and 1.0 < np.mean(vs) < 5.0
+    assert np.mean(np.array(vs) > stats.chi2.isf(1e-3 / 16, 1)) < 0.01
+    assert np.mean(np.array(hs) > stats.chi2.isf(1e-3 / 16, 2)) < 0.01
+    assert np.mean(naive) > 5 * np.mean(vs)
+
+
+def test_gnss_ramp_test_on_fixes():
+    frame = load_scenario("septfonds-wide").runway.frame
+    g = GnssRampTest(frame, 6.0, np.array([0.5, 0.5, 0.8]), 120.0, (28.0, 23.5))
+    v = np.array([30.0, -1.0, 1.5])
+    p0 = np.array([-800.0, 10.0, -45.0])
+    out = [g.add_fix(_fix(frame, 0.2 * k, p0 + v * 0.2 * k, v)) for k in range(20)]
+    assert out[0] is None and out[1] is None and max(max(r) for r in out[2:]) < 1e-6
+    # a 1 m/s ramp down from fix 19: vertical, not horizontal
+    for k in range(20, 30):
+        r = g.add_fix(_fix(frame, 0.2 * k, p0 + v * 0.2 * k + [0.0, 0.0, 1.0 * 0.2 * (k - 19)], v))
+    assert r[1] > 1.0 and r[0] < 0.1
+    assert g.last[2][2] == pytest.approx(1.0, rel=1e-3) and g.last[3] == pytest.approx(2.0)
+    assert len(g._fixes) <= 31  # window of 6 s at 5 Hz
+    assert g.add_fix(_fix(frame, 1.0, p0, v)) is None  # older than the newest
+    assert g.add_fix(_fix(frame, 9.0, p0 + v * 9.0, v)) is None  # after a gap: chain restarts
 
 
 # --------------------------------------------------------------------------------------------
@@ -360,18 +441,46 @@ def test_gnss_step_is_detected_excluded_and_the_approach_continues():
     _accuracy_targets_met(res, outs)
 
 
+def _first_faulty_fix_ns(res, fault):
+    """The onset as ``faults/metrics.py`` defines it: the first fix the fault changes."""
+    ctx = context_for_simulation(res)
+    return min(r.t_ns for r in res.records if isinstance(r, GnssFix) and fault.window.active(r.t_ns, ctx))
+
+
 def test_gnss_ramp_is_detected_and_excluded():
     res = _sim("septfonds-wide", 15)
-    faulty = apply_faults(res.records, [GnssRamp(window=Window(from_distance_m=ONSET_M),
-                                                 rate_inN_mps=(0.5, 0.0, 0.0))],
-                          context_for_simulation(res))
+    fault = GnssRamp(window=Window(from_distance_m=ONSET_M), rate_inN_mps=(0.5, 0.0, 0.0))
+    faulty = apply_faults(res.records, [fault], context_for_simulation(res))
     mon, outs = _run(res, faulty)
     ex = _exclusion(outs, "gnss")
-    # measured over 10 seeds: 1.1-2.4 s, median 1.8 s (docs/integrity.md)
-    assert 0 < ex.t_ns - _onset_ns(res) <= 2.5 * NS
+    assert 0 < ex.t_ns - _first_faulty_fix_ns(res, fault) <= 2 * NS
+    why = [e for e in _events(outs, "innovation_inconsistent") if e.sensor == "gnss"][0]
+    assert why.values["test"] == "gnss_ramp_glr" and why.t_ns <= ex.t_ns
+    assert why.values["slope_inN_mps"][0] == pytest.approx(0.5, abs=0.25)
     bad, _ = _misleading(res, outs)
     assert bad == 0
     _accuracy_targets_met(res, outs)
+
+
+@pytest.mark.parametrize("seed, rate, within_s", [
+    (21, (0.0, 0.5, 0.0), 2.0), (22, (-0.35, 0.35, 0.0), 2.0),
+    (15, (0.0, 0.0, 0.5), 3.5), (23, (0.0, 0.0, 0.5), 3.5), (24, (0.0, 0.0, -0.5), 3.5)])
+def test_gnss_ramps_of_half_a_metre_per_second_are_excluded(seed, rate, within_s):
+    """Issue #6: a 0.5 m/s ramp is excluded by the ramp GLR, horizontally (any direction)
+    within 2 s of its first faulty fix; vertically within 3.5 s (measured over 200 approaches,
+    docs/integrity.md: 1.4 s median, about 1 % over 2 s horizontally; 1.8 s median, a quarter
+    over 2 s and at most 3.2 s vertically, the receiver's larger vertical error)."""
+    res = _sim("septfonds-wide", seed)
+    fault = GnssRamp(window=Window(from_distance_m=ONSET_M), rate_inN_mps=rate)
+    mon, outs = _run(res, apply_faults(res.records, [fault], context_for_simulation(res)))
+    ex = _exclusion(outs, "gnss")
+    assert 0 < ex.t_ns - _first_faulty_fix_ns(res, fault) <= within_s * NS
+    why = [e for e in _events(outs, "innovation_inconsistent") if e.sensor == "gnss"][0]
+    assert why.values["test"] in ("gnss_ramp_glr", "gnss_consistency")  # GNSS-only tests
+    assert not [e for e in _events(outs) if e.t_ns < _first_faulty_fix_ns(res, fault)
+                and e.kind in ("fault_detected", "alert")]
+    bad, _ = _misleading(res, outs)
+    assert bad == 0
 
 
 def test_baro_step_is_attributed_to_the_baro():
@@ -496,6 +605,27 @@ def test_two_consistent_explanations_exclude_neither():
                        _pub(ils=1.3), out)
     assert mon.excluded == [] and [e.kind for e in out] == ["exclusion_failed"]
     assert "ambiguous" in out[0].reason
+
+
+def test_a_failed_gnss_only_test_resolves_an_ambiguity():
+    """GNSS vertical ramp (septfonds-wide seed 15, observed with a smoother reset of the
+    ILS-excluded sub-solution): the ramp GLR of the GNSS fixes fails and the ILS-excluded
+    sub-solution separates; both sub-solutions consistent. No other sensor's fault can fail a
+    test of the GNSS fixes against themselves: GNSS is excluded. The same evidence from the
+    GNSS innovation test alone (which a fault elsewhere can set off) stays ambiguous."""
+    t = 10 * NS
+    for internal, excluded in ((1.05, ["gnss"]), (0.0, [])):
+        mon = _bank({"gnss": OK, "ils": OK, "baro": {**OK, "gnss": 1.1}, "vision": {**OK, "gnss": 1.1}})
+        mon._ramp_ratio = (internal, t - NS // 5)
+        out = []
+        mon._try_exclusion(t, {"gnss": 1.05, "ils": 1.2, "baro": 0.1, "vision": 0.0}, {},
+                           _pub(gnss=1.05), out)
+        assert mon.excluded == excluded, [e.reason for e in out]
+    mon = _bank({"gnss": OK, "ils": OK, "baro": OK, "vision": OK})
+    mon._ramp_ratio = (1.05, t - 3 * NS)  # a stale result (more than 1 s old) does not count
+    out = []
+    mon._try_exclusion(t, {"gnss": 1.05, "ils": 1.2, "baro": 0.1, "vision": 0.0}, {}, _pub(gnss=1.05), out)
+    assert mon.excluded == [] and "ambiguous" in out[0].reason
 
 
 def test_a_gnss_step_is_still_excluded_at_once():

@@ -360,6 +360,17 @@ def test_pose_recovered_from_any_rendered_view_in_the_approach_cone(
     assert np.degrees(np.linalg.norm(so3_log(d.R_CtoR.T @ R))) < 0.3
 
 
+@pytest.mark.xfail(strict=True, reason="open (found by the property test above, 2026-12-14): at "
+                   "the cone's near, flat corner (120 m, 2.5 deg glide, aim at the threshold, "
+                   "|lateral| >= 1.5 m) stages 1-3 give one bar candidate where the matcher needs "
+                   "two; 125 m or 2.7 deg detect (with two candidates of six bars: docs/vision.md)")
+def test_the_cones_near_flat_corner_is_detected(narrow_detector):
+    R, p = approach_pose(120.0, 2.5, 1.5, 0.0, 0.0)
+    img, _, _ = render_marker_image(NARROW, MARKER, R, p, seed=0)
+    d = narrow_detector.detect(img)
+    assert d.detected, d.reason
+
+
 def test_ippe_gives_the_true_pose_among_its_two():
     from vision.pose import ippe_poses
 

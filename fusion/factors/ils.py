@@ -33,7 +33,8 @@ from datasets.runway import (
 )
 from fusion.factors._common import as_noise, pose_parts, rotation, skew, vector
 
-__all__ = ["localizer_model", "glideslope_model", "localizer_factor", "glideslope_factor"]
+__all__ = ["localizer_model", "glideslope_model", "localizer_factor", "glideslope_factor",
+           "IlsBeamMonitor"]
 
 _RHO_FLOOR_M = 1e-3
 
@@ -128,3 +129,104 @@ def glideslope_factor(
     """
     return _ils_factor(glideslope_model, "glide slope", x_key, ils_geometry, R_NtoR, p_IinB_m,
                        ddm, noise)
+
+
+class IlsBeamMonitor:
+    """Checks of each ILS beam's output beyond the single-measurement gate.
+
+    ILS errors are not white: beam bends (multipath off buildings and terrain) are errors of
+    0.01-0.05 DDM varying with the distance over hundreds of metres, a receiver that lost the
+    signal without its flag holds the last value. The white-noise-plus-slow-state model of the
+    filter (``loc_sigma_ddm``, ``ils_bias_*``) fits neither, and each single innovation can stay
+    inside the 5-sigma gate while the smoother follows the wrong beam with a confident
+    covariance (NEES 11-15 instead of 6 in ``docs/reliability.md``). Two checks per beam:
+
+    * **stuck value** (:meth:`stuck`): the DDM repeats bit-identically for ``stuck_samples``
+      samples spanning at least ``stuck_min_s``; a live beam's receiver noise never repeats a
+      float exactly. Rejected (``stuck_value``) until the value changes.
+    * **windowed consistency** (:meth:`consistency`): ``sum(NIS)`` over the last ``window``
+      attempts (fused, gated or rejected by this test: the innovation against the estimate is
+      computed for each) against ``chi2(window)``. Above the quantile of ``tail`` the beam is
+      *inconsistent* and rejected (``inconsistent``); it is readmitted once ``window`` attempts
+      since then sum below the quantile of ``readmit_tail``. While rejected, the innovations
+      are against an estimate that does not use the beam, so the test keeps watching it.
+
+    Each state change is returned as words for the filter's event (``None`` otherwise).
+    """
+
+    def __init__(self, stuck_samples: int, stuck_min_s: float, window: int, tail: float,
+                 readmit_tail: float) -> None:
+        from collections import deque
+
+        from scipy import stats
+
+        self.stuck_samples, self.stuck_min_ns = int(stuck_samples), int(stuck_min_s * 1e9)
+        self.window = int(window)
+        self._limit = float(stats.chi2.isf(tail, self.window)) if self.window else math.inf
+        self._readmit = float(stats.chi2.isf(readmit_tail, self.window)) if self.window else math.inf
+        self._last: dict[str, tuple[float, int, int, int]] = {}  # beam -> (ddm, count, first t, last t)
+        self._stuck: set[str] = set()
+        self._nis: dict[str, deque] = {}
+        self._deque = deque
+        self._since: dict[str, int] = {}  # beam -> attempts since it was declared inconsistent
+        self.inconsistent: set[str] = set()
+
+    @property
+    def rejected_beams(self) -> frozenset[str]:
+        """The beams rejected now, by either check."""
+        return frozenset(self._stuck | self.inconsistent)
+
+    def reset(self) -> None:
+        """Forget the consistency test's innovations and verdicts (the filter re-initialised:
+        they were against a state it dropped); the stuck-value check keeps its memory."""
+        self._nis.clear()
+        self._since.clear()
+        self.inconsistent.clear()
+
+    def stuck(self, beam: str, t_ns: int, ddm: float) -> tuple[bool, str | None]:
+        """(the value is stuck, a state change's words or None) for one valid sample."""
+        if self.stuck_samples <= 0:
+            return False, None
+        last = self._last.get(beam)
+        if last is not None and t_ns <= last[3]:
+            return last[1] >= self.stuck_samples and last[3] - last[2] >= self.stuck_min_ns, None
+        if last is not None and last[0] == ddm:
+            n, t0 = last[1] + 1, last[2]
+        else:
+            n, t0 = 1, t_ns
+        self._last[beam] = (ddm, n, t0, t_ns)
+        is_stuck = n >= self.stuck_samples and t_ns - t0 >= self.stuck_min_ns
+        change = None
+        if is_stuck and beam not in self._stuck:
+            self._stuck.add(beam)
+            change = (f"{beam} stuck: DDM {ddm!r} repeated bit-identically {n} times over "
+                      f"{(t_ns - t0) / 1e9:.2f} s since t={t0} ns; rejected until it changes")
+        elif not is_stuck and beam in self._stuck and n == 1:
+            self._stuck.discard(beam)
+            change = f"{beam} no longer stuck: DDM changed to {ddm!r} at t={t_ns} ns"
+        return is_stuck, change
+
+    def consistency(self, beam: str, nis: float) -> tuple[bool, str | None]:
+        """(the beam is rejected as inconsistent, a state change's words or None) after one
+        attempt with normalised innovation squared ``nis``."""
+        if self.window <= 0 or not math.isfinite(nis):
+            return beam in self.inconsistent, None
+        h = self._nis.get(beam)
+        if h is None:
+            h = self._nis[beam] = self._deque(maxlen=self.window)
+        h.append(float(nis))
+        total = sum(h)
+        if beam not in self.inconsistent:
+            if len(h) == self.window and total > self._limit:
+                self.inconsistent.add(beam)
+                self._since[beam] = 0
+                return True, (f"{beam} inconsistent: sum of the last {self.window} NIS {total:.1f} "
+                              f"above the chi-square({self.window}) limit {self._limit:.1f} "
+                              "(innovations not white); rejected until a window is consistent")
+            return False, None
+        self._since[beam] += 1
+        if self._since[beam] >= self.window and total < self._readmit:
+            self.inconsistent.discard(beam)
+            return False, (f"{beam} consistent again: sum of the last {self.window} NIS "
+                           f"{total:.1f} below {self._readmit:.1f}; readmitted")
+        return True, None

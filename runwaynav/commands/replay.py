@@ -195,6 +195,9 @@ LOG_PROFILE = {"update_period_s": 0.5, "smoothed_covariance_period_s": 0.0}
 def options_for_log(options, metadata: Mapping[str, str], profile: bool = False):
     """``options`` with the IMU noise densities the log's metadata gives, where unset, and
     (``profile``, for a recorded MAVLink log run without ``--config``) :data:`LOG_PROFILE`.
+    A consumer-grade (autopilot's) IMU also gets the IMU monitor's implausible-rate bound
+    raised to the gyro's range, unless configured: a small UAV's rates are not an approach
+    aircraft's.
 
     Returns ``(options, notes)``; each note says what was taken from where.
     """
@@ -217,6 +220,18 @@ def options_for_log(options, metadata: Mapping[str, str], profile: bool = False)
             notes.append(f"IMU {attr.replace('_', ' ')} {value:g} {unit} from the log's metadata")
     if changes:
         options = replace(options, imu=replace(imu, **changes))
+    from fusion.options import ImuMonitorOptions
+
+    mon = options.imu_monitor
+    approach_class_rate = ImuMonitorOptions.max_rate_radps  # the default, unless configured
+    if (metadata.get("imu_grade") == "consumer" and mon.enabled
+            and mon.max_rate_radps == approach_class_rate and mon.gyro_range_radps > mon.max_rate_radps):
+        # an autopilot's log is a small UAV's: a multirotor or an aerobatic model holds rates an
+        # approach-class aircraft never does (log171's quad tumbled at 6.2 rad/s for 1 s and was
+        # bridged on a zero rate); only the stuck and saturation checks judge its gyro
+        options = replace(options, imu_monitor=replace(mon, max_rate_radps=mon.gyro_range_radps))
+        notes.append(f"IMU monitor: rates up to the gyro range ({mon.gyro_range_radps:g} rad/s) are "
+                     "plausible for an autopilot's (small UAV's) consumer-grade IMU")
     return options, notes
 
 

@@ -22,3 +22,20 @@ def test_filter_keeps_estimating_under_the_fault(name):
     (run,) = corpus.fault_runs([name])  # raises Finding on NaN, a crash or a bad covariance
     assert run.to_the_end, run
     assert math.isfinite(run.end_error_m) and run.samples > 0 and run.nees_mean is not None
+
+
+#: chi-square(6) 97.5 % point: the NEES mean of an honest covariance stays well below it
+NEES_HIGH = 14.45
+
+
+@pytest.mark.parametrize("name", ["ils-beam-bends", "ils-glideslope-frozen"])
+def test_ils_faults_leave_the_covariance_honest(name):
+    # was: NEES mean 11.3 (beam bends, 0.73 of the nodes inside the 95 % band) and 15.2
+    # (frozen glide slope, 0.60): the correlated / stuck DDM was fused as white noise. Now the
+    # windowed consistency test and the stuck-value check of each beam
+    # (fusion.factors.ils.IlsBeamMonitor) reject it
+    (run,) = corpus.fault_runs([name])
+    assert run.to_the_end and run.nees_mean is not None
+    assert run.nees_mean < 8.0 and run.nees_inside_95 >= 0.85, run
+    assert run.max_error_m < 0.45, run
+

@@ -42,11 +42,12 @@ def test_objects_that_are_not_records():
     assert not failures, failures
 
 
-@pytest.mark.xfail(strict=True, reason="fusion: an IMU giving plausible garbage (gyro stuck "
-                   "at 30 rad/s, inside the 40 rad/s absurd bound) is integrated; the estimate "
-                   "ends hundreds of metres off with every aid gated out and no event: needs "
-                   "IMU-fault detection, not input validation")
 def test_a_stuck_gyro_does_not_bend_the_estimate_silently():
+    # was: the gyro stuck at 30 rad/s (inside the absurd-value bound) was integrated; the
+    # estimate ended 340 m off with most aids gated out and no event. Now the IMU monitor
+    # (fusion.imu_monitor) declares the gyro stuck after 20 bit-identical samples (event
+    # imu_fault), bridges it by a zero-rate model with inflated noise and re-initialises from
+    # the aids: end error ~0.02 m, every aid fused at >= 90 % of its nominal count
     failures, _ = failures_by_class(corpus.imu_fault_cases())
     assert not failures, failures
 
