@@ -88,7 +88,7 @@ from fusion.factors.vision import (
 from fusion.noise import check_covariance
 from fusion.options import FusionOptions, SensorFusion, VisionCoupling
 from fusion.filter import GNSS_DEFAULT_ACCURACY, MAX_RANGE_M
-from fusion.imu_monitor import CONSEQUENCE_SPAN_NS, AidRejectionMonitor, ImuMonitor, bridge_noise
+from fusion.imu_monitor import AidRejectionMonitor, ImuMonitor, bridge_noise
 from fusion.outputs import AidStatus, FilterEvent, Reason, Sensor, SmoothedState, StateEstimate
 
 __all__ = ["EkfOptions", "EkfState", "EkfFilter", "N_ERR", "gate_threshold"]
@@ -297,8 +297,6 @@ class EkfFilter:
         self._imu_mon = ImuMonitor(fo.imu_monitor, noiseless=md.get("noise") == "false")
         self._aid_mon = AidRejectionMonitor(fo.imu_monitor)
         self._nominal_imu_noise = self.imu_noise
-        self._consequence_trips = 0
-        self._last_trip_ns = -(2 ** 62)
         self._ils_mon = IlsBeamMonitor(fo.ils_stuck_samples, fo.ils_stuck_min_s, fo.ils_consistency_window,
                                        fo.ils_consistency_tail, fo.ils_readmit_tail)
 
@@ -425,15 +423,11 @@ class EkfFilter:
             trip = self._aid_mon.observe(o.sensor, o.t_ns, o.fused, o.reason)
             if trip is None:
                 continue
-            if trip.t_ns - self._last_trip_ns > CONSEQUENCE_SPAN_NS:
-                self._consequence_trips = 0  # trips that far apart are not one fault
-            self._consequence_trips += 1
-            self._last_trip_ns = trip.t_ns
             mo = self.options.fusion.imu_monitor
             what = "the IMU is the suspect"
-            if mo.consequence_limit and self._consequence_trips >= mo.consequence_limit:
+            if trip.declared_faulty:
                 self.imu_noise = bridge_noise(self.imu_noise, mo, ("gyro", "accelerometer"), bias_priors=True)
-                what = f"IMU declared faulty after {self._consequence_trips} trips: noise inflated"
+                what = f"IMU declared faulty after {trip.trips} trips: noise inflated"
             self._out.append(FilterEvent(trip.t_ns, "imu_suspect", f"{trip.detail}; {what}; "
                                                                    "restarting from the aids"))
             self._restart()

@@ -82,7 +82,7 @@ from fusion.factors.gnss import (
 from fusion.factors.ils import (
     IlsBeamMonitor, glideslope_factor, glideslope_model, localizer_factor, localizer_model,
 )
-from fusion.imu_monitor import CONSEQUENCE_SPAN_NS, AidRejectionMonitor, ImuMonitor, bridge_noise
+from fusion.imu_monitor import AidRejectionMonitor, ImuMonitor, bridge_noise
 from fusion.factors.vision import (
     BEHIND_CAMERA_RESIDUAL_PX, PointBehindCameraError, key_features_factor, key_features_model, mount_pose,
     vision_pose_prior_factor, vision_pose_residual,
@@ -288,8 +288,6 @@ class NavigationFilter:
         self._imu_mon = ImuMonitor(options.imu_monitor, noiseless=meta.get("noise") == "false")
         self._aid_mon = AidRejectionMonitor(options.imu_monitor)
         self._nominal_imu_noise = self.imu_noise
-        self._consequence_trips = 0
-        self._last_trip_ns = -(2 ** 62)
         self._ils_mon = IlsBeamMonitor(options.ils_stuck_samples, options.ils_stuck_min_s,
                                        options.ils_consistency_window, options.ils_consistency_tail,
                                        options.ils_readmit_tail)
@@ -1189,16 +1187,11 @@ class NavigationFilter:
             trip = self._aid_mon.observe(o.sensor, o.t_ns, o.fused, o.reason)
             if trip is None:
                 continue
-            if trip.t_ns - self._last_trip_ns > CONSEQUENCE_SPAN_NS:
-                self._consequence_trips = 0  # trips that far apart are not one fault
-            self._consequence_trips += 1
-            self._last_trip_ns = trip.t_ns
-            lim = self.options.imu_monitor.consequence_limit
             what = "the IMU (the shared propagation) is the suspect"
-            if lim and self._consequence_trips >= lim:
+            if trip.declared_faulty:
                 self.imu_noise = bridge_noise(self.imu_noise, self.options.imu_monitor,
                                               ("gyro", "accelerometer"), bias_priors=True)
-                what = (f"IMU declared faulty after {self._consequence_trips} such trips: noise "
+                what = (f"IMU declared faulty after {trip.trips} such trips: noise "
                         f"inflated to the bridge's ({self.imu_noise.gyro_noise_density:.3g} rad/s/"
                         f"sqrt(Hz), {self.imu_noise.accel_noise_density:.3g} m/s^2/sqrt(Hz))")
             self._note("imu_suspect", f"{trip.detail}; {what}; re-initialising from the aids",

@@ -209,6 +209,8 @@ class AidRejection:
     t_ns: int
     groups: dict[str, tuple[int, int]]  # group -> (rejected, gated attempts)
     detail: str
+    trips: int = 1  #: this trip's number among trips within CONSEQUENCE_SPAN_NS of each other
+    declared_faulty: bool = False  #: ``trips`` reached ``consequence_limit``: inflate the IMU noise
 
 
 class AidRejectionMonitor:
@@ -219,6 +221,7 @@ class AidRejectionMonitor:
         self.options = options
         self._hist: dict[str, deque[tuple[int, bool]]] = {}
         self._last_trip_ns: int | None = None
+        self._trips = 0  # trips within CONSEQUENCE_SPAN_NS of one another (kept by reset)
 
     def reset(self) -> None:
         """Forget the history (after a re-initialisation the old innovations mean nothing)."""
@@ -255,11 +258,15 @@ class AidRejectionMonitor:
                     stats[g] = (r, n)
         if len(stats) < o.consequence_min_groups:
             return None
+        if self._last_trip_ns is None or t - self._last_trip_ns > CONSEQUENCE_SPAN_NS:
+            self._trips = 0  # trips that far apart are not one fault
+        self._trips += 1
         self._last_trip_ns = t
         self._hist.clear()
         words = ", ".join(f"{g} {r}/{n}" for g, (r, n) in sorted(stats.items()))
         return AidRejection(t, stats, f"aids rejected at the gate together over the last "
-                                      f"{o.consequence_window_s:g} s: {words}")
+                                      f"{o.consequence_window_s:g} s: {words}", self._trips,
+                            bool(o.consequence_limit) and self._trips >= o.consequence_limit)
 
 
 def bridge_noise(noise, options: ImuMonitorOptions, sensors: tuple[str, ...],

@@ -109,6 +109,18 @@ def predicted_model(offset: ImuOffset, model: PoseModel, R_a: F64, p_a: F64, v_a
     R_m = R_a @ offset.dR
     p_m = p_a + v_a * tau + (0.5 * tau * tau) * offset.g_inN_mps2 + R_a @ d
     h, J_h, J_z = model(R_m, p_m, zb)
+    jx, jv, jb = _pose_chain(offset, J_h, d, R_m)
+    jac = {"x": jx, "v": jv, "b": jb}
+    if J_z is not None:
+        jac["z"] = J_z
+    return np.atleast_1d(np.asarray(h, float)), jac
+
+
+def _pose_chain(offset: ImuOffset, J_h: F64, d: F64, R_m: F64) -> tuple[F64, F64, F64]:
+    """``(J_x, J_v, J_b)`` of a model's pose Jacobian ``J_h`` (k x 6, [theta, p]) through the IMU
+    increment: ``A = J_h,t dR^T``, ``J_x = [J_h,theta dR^T - A skew(d), A]``,
+    ``J_v = tau J_h,t R_m^T``, ``J_b = [-tau^2 / 2 A, 0]``."""
+    tau = offset.tau_s
     dRt = offset.dR.T
     A = J_h[:, 3:] @ dRt
     k = J_h.shape[0]
@@ -117,10 +129,7 @@ def predicted_model(offset: ImuOffset, model: PoseModel, R_a: F64, p_a: F64, v_a
     jx[:, 3:] = A
     jb = np.zeros((k, 6))
     jb[:, :3] = (-0.5 * tau * tau) * A
-    jac = {"x": jx, "v": tau * (J_h[:, 3:] @ R_m.T), "b": jb}
-    if J_z is not None:
-        jac["z"] = J_z
-    return np.atleast_1d(np.asarray(h, float)), jac
+    return jx, tau * (J_h[:, 3:] @ R_m.T), jb
 
 
 def predicted_nav_model(offset: ImuOffset, model: NavModel, R_a: F64, p_a: F64, v_a: F64,
@@ -137,15 +146,7 @@ def predicted_nav_model(offset: ImuOffset, model: NavModel, R_a: F64, p_a: F64, 
     p_m = p_a + v_a * tau + (0.5 * tau * tau) * offset.g_inN_mps2 + R_a @ d
     v_m = v_a + tau * offset.g_inN_mps2 + R_a @ u
     h, J_h, J_hv, J_s = model(R_m, p_m, v_m, s)
-    dRt = offset.dR.T
-    A = J_h[:, 3:] @ dRt
-    k = J_h.shape[0]
-    jx = np.empty((k, 6))
-    jx[:, :3] = J_h[:, :3] @ dRt - A @ skew(d)
-    jx[:, 3:] = A
-    jb = np.zeros((k, 6))
-    jb[:, :3] = (-0.5 * tau * tau) * A
-    jv = tau * (J_h[:, 3:] @ R_m.T)
+    jx, jv, jb = _pose_chain(offset, J_h, d, R_m)
     if J_hv is not None:
         B = J_hv @ R_a
         jx[:, :3] -= B @ skew(u)
