@@ -73,21 +73,20 @@ def _arrival(rec: Record) -> tuple[int, int]:
     return (getattr(rec, "arrival_t_ns", rec.t_ns), rec.t_ns)
 
 
-def simulate(
-    scenario: Scenario,
-    seed: int | None = None,
-    image_hook: vision.ImageHook | None = None,
-    progress: Progress | None = None,
-) -> SimulationResult:
-    """Simulate one approach. ``seed`` overrides the scenario's."""
-    sc = scenario if seed is None else scenario.with_seed(seed)
+def random_streams(sc: Scenario) -> tuple[dict[str, np.random.SeedSequence],
+                                          dict[str, np.random.Generator]]:
+    """One independent seed sequence and generator per stream (:data:`_STREAMS`) from the
+    scenario's seed, so a sensor's noise does not change when another sensor's settings do."""
     streams = dict(zip(_STREAMS, np.random.SeedSequence(sc.seed).spawn(len(_STREAMS))))
-    rng = {k: np.random.default_rng(v) for k, v in streams.items()}
-    timings: dict[str, float] = {}
-    report = progress or (lambda stage, frac: None)
+    return streams, {k: np.random.default_rng(v) for k, v in streams.items()}
 
-    runway = sc.runway
-    frame = runway.frame
+
+def fly_scenario(sc: Scenario, rng: dict[str, np.random.Generator]):
+    """``(truth trajectory, gravity m/s^2)`` of the scenario's approach (guidance, Dryden gusts
+    from ``rng["turbulence"]`` when the scenario is noisy)."""
+    from dataclasses import replace
+
+    frame = sc.runway.frame
     g = normal_gravity_mps2(frame.lat_deg, frame.height_m)
     plan = ApproachPlan(
         start_distance_m=sc.start_distance_m, end_distance_m=sc.end_distance_m,
@@ -96,11 +95,7 @@ def simulate(
         correction_time_s=sc.correction_time_s, wind_inN_mps=sc.wind_inN_mps,
         imu_rate_hz=sc.imu_rate_hz,
     )
-    from dataclasses import replace
     aircraft = replace(sc.aircraft, approach_airspeed_mps=sc.airspeed_mps)
-
-    t = time.perf_counter()
-    report("trajectory", 0.0)
     ground_speed = max(sc.airspeed_mps - np.hypot(*sc.wind_inN_mps[:2]), 5.0)
     n_max = int((sc.start_distance_m - sc.end_distance_m) / ground_speed * 1.5 * sc.imu_rate_hz) + 10
     gusts = None
@@ -109,7 +104,26 @@ def simulate(
             np.radians(sc.glide_path_deg))
         gusts = dryden_gusts(n_max, plan.dt_ns / NS, sc.airspeed_mps, mean_height,
                              sc.turbulence.w20_mps, rng["turbulence"])
-    traj = fly_approach(plan, aircraft, frame.R_NtoR, g, gusts_inR_mps=gusts, max_steps=n_max)
+    return fly_approach(plan, aircraft, frame.R_NtoR, g, gusts_inR_mps=gusts, max_steps=n_max), g
+
+
+def simulate(
+    scenario: Scenario,
+    seed: int | None = None,
+    image_hook: vision.ImageHook | None = None,
+    progress: Progress | None = None,
+) -> SimulationResult:
+    """Simulate one approach. ``seed`` overrides the scenario's."""
+    sc = scenario if seed is None else scenario.with_seed(seed)
+    streams, rng = random_streams(sc)
+    timings: dict[str, float] = {}
+    report = progress or (lambda stage, frac: None)
+
+    runway = sc.runway
+    frame = runway.frame
+    t = time.perf_counter()
+    report("trajectory", 0.0)
+    traj, g = fly_scenario(sc, rng)
     timings["trajectory"] = time.perf_counter() - t
 
     ctx = SensorContext(traj, frame, runway.elevation_m, noise=sc.noise)
@@ -117,7 +131,7 @@ def simulate(
     metadata: dict[str, str] = {
         "generator": "runwaynav simulate", "scenario": sc.name, "scenario_source": sc.source,
         "seed": str(sc.seed), "noise": str(sc.noise).lower(), "runway": runway.name,
-        "aircraft": aircraft.name, "gravity_mps2": repr(g),
+        "aircraft": sc.aircraft.name, "gravity_mps2": repr(g),
         "origin_lat_deg": repr(frame.lat_deg), "origin_lon_deg": repr(frame.lon_deg),
         "origin_height_m": repr(frame.height_m), "heading_deg": repr(float(np.degrees(frame.heading_rad))),
         "imu_rate_hz": repr(sc.imu_rate_hz), "imu_grade": sc.imu.grade,

@@ -38,38 +38,17 @@ ONSETS_M = (700.0, 600.0, 500.0)
 def gnss_fixes(scenario_name: str, seed: int, start_distance_m: float | None = None):
     """``(scenario, sensor context, fixes)`` of one approach: the GNSS fixes of
     ``simulate(scenario, seed)`` without simulating the other sensors."""
-    from datasets.geodesy import normal_gravity_mps2
     from datasets.scenario import load_scenario
     from datasets.sensors import SensorContext, gnss
-    from datasets.simulator import _STREAMS
-    from datasets.trajectory import ApproachPlan, fly_approach
-    from datasets.turbulence import dryden_gusts
+    from datasets.simulator import fly_scenario, random_streams
 
     sc = load_scenario(scenario_name)
     if start_distance_m is not None:
         sc = replace(sc, start_distance_m=start_distance_m)
     sc = sc.with_seed(seed)
-    streams = dict(zip(_STREAMS, np.random.SeedSequence(sc.seed).spawn(len(_STREAMS))))
-    rng = {k: np.random.default_rng(v) for k, v in streams.items()}
-    frame = sc.runway.frame
-    g = normal_gravity_mps2(frame.lat_deg, frame.height_m)
-    plan = ApproachPlan(
-        start_distance_m=sc.start_distance_m, end_distance_m=sc.end_distance_m,
-        glide_path_deg=sc.glide_path_deg, aim_z_m=sc.aim_z_m,
-        lateral_offset_m=sc.lateral_offset_m, vertical_offset_m=sc.vertical_offset_m,
-        correction_time_s=sc.correction_time_s, wind_inN_mps=sc.wind_inN_mps,
-        imu_rate_hz=sc.imu_rate_hz)
-    aircraft = replace(sc.aircraft, approach_airspeed_mps=sc.airspeed_mps)
-    ground_speed = max(sc.airspeed_mps - np.hypot(*sc.wind_inN_mps[:2]), 5.0)
-    n_max = int((sc.start_distance_m - sc.end_distance_m) / ground_speed * 1.5 * sc.imu_rate_hz) + 10
-    gusts = None
-    if sc.noise and sc.turbulence.w20_mps > 0:
-        mean_height = 0.5 * (sc.start_distance_m + sc.end_distance_m + 2 * sc.aim_z_m) * np.tan(
-            np.radians(sc.glide_path_deg))
-        gusts = dryden_gusts(n_max, plan.dt_ns / NS, sc.airspeed_mps, mean_height,
-                             sc.turbulence.w20_mps, rng["turbulence"])
-    traj = fly_approach(plan, aircraft, frame.R_NtoR, g, gusts_inR_mps=gusts, max_steps=n_max)
-    ctx = SensorContext(traj, frame, sc.runway.elevation_m, noise=sc.noise)
+    _, rng = random_streams(sc)
+    traj, _ = fly_scenario(sc, rng)
+    ctx = SensorContext(traj, sc.runway.frame, sc.runway.elevation_m, noise=sc.noise)
     return sc, ctx, gnss.simulate(ctx, sc.gnss, rng["gnss"])
 
 
