@@ -360,7 +360,17 @@ def test_undistort_matches_cv2_undistort_points(cam: CameraIntrinsics) -> None:
         uv.reshape(-1, 1, 2), cam.K, _cv_dist(cam), P=cam.K, criteria=criteria
     )
     # OpenCV iterates a fixed point to a pixel-level epsilon; ours converges to 1e-12 normalized.
-    np.testing.assert_allclose(cam.undistort_pixels(uv), und_cv.reshape(-1, 2), rtol=0, atol=1e-6)
+    # Near the fold of strong distortion OpenCV's fixed point can leave the monotonic branch
+    # (found: 64 x 264 px, fx 32, k1 0.25, k2 -0.0156: its answer re-distorts to NaN, ours to
+    # the input within 6e-14), so it is the reference only where it is an inverse; ours must be
+    # one everywhere.
+    und_cv = und_cv.reshape(-1, 2)
+    ours = cam.undistort_pixels(uv)
+    np.testing.assert_allclose(cam.distort_pixels(ours), uv, rtol=0, atol=1e-6)
+    with np.errstate(invalid="ignore"):
+        cv_ok = np.all(np.abs(cam.distort_pixels(und_cv) - uv) < 1e-6, axis=1)
+    assert cv_ok.sum() >= 0.9 * len(uv)  # OpenCV fails only near the fold
+    np.testing.assert_allclose(ours[cv_ok], und_cv[cv_ok], rtol=0, atol=1e-6)
 
 
 def test_undistort_converges_tighter_than_cv2_default() -> None:
