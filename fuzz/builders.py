@@ -185,12 +185,11 @@ def tlog_boundaries(data: bytes) -> list[int]:
 
 
 # --- DataFlash ---------------------------------------------------------------------------------
-_DF_TYPES = {  # name: (type id, struct format, format chars, columns)
-    "IMU": (0x81, "<QBffffff", "QBffffff", "TimeUS,I,GyrX,GyrY,GyrZ,AccX,AccY,AccZ"),
-    "BARO": (0x82, "<QBff", "QBff", "TimeUS,I,Press,Temp"),
-    "GPS": (0x83, "<QBBIHBfiiffff", "QBBIHBfLLffff",
-            "TimeUS,I,Status,GMS,GWk,NSats,HDop,Lat,Lng,Alt,Spd,GCrs,VZ"),
-    "ATT": (0x84, "<Qfff", "Qfff", "TimeUS,Roll,Pitch,Yaw"),
+_DF_TYPES = {  # name: (type id, format chars, columns)
+    "IMU": (0x81, "QBffffff", "TimeUS,I,GyrX,GyrY,GyrZ,AccX,AccY,AccZ"),
+    "BARO": (0x82, "QBff", "TimeUS,I,Press,Temp"),
+    "GPS": (0x83, "QBBIHBfLLffff", "TimeUS,I,Status,GMS,GWk,NSats,HDop,Lat,Lng,Alt,Spd,GCrs,VZ"),
+    "ATT": (0x84, "Qfff", "TimeUS,Roll,Pitch,Yaw"),
 }
 
 
@@ -202,24 +201,24 @@ def _df_fmt(type_id: int, name: str, fmt_chars: str, columns: str, length: int) 
 @functools.lru_cache(maxsize=2)
 def built_dataflash(n_imu: int = 60) -> bytes:
     """A modern-format DataFlash log: FMT records, then IMU at 50 Hz, BARO, GPS and ATT."""
-    out = [_df_fmt(_FMT_TYPE, "FMT", "BBnNZ", "Type,Length,Name,Format,Columns", _FMT_LEN)]
-    for name, (tid, st, chars, cols) in _DF_TYPES.items():
-        out.append(_df_fmt(tid, name, chars, cols, 3 + struct.calcsize(st)))
+    import io
 
-    def rec(name: str, *values) -> bytes:
-        tid, st, _, _ = _DF_TYPES[name]
-        return DF_HEAD + bytes([tid]) + struct.pack(st, *values)
+    from datasets.logs.dataflash_writer import DataflashWriter
 
+    buf = io.BytesIO()
+    w = DataflashWriter(buf)
+    for name, (tid, chars, cols) in _DF_TYPES.items():
+        w.define(name, tid, chars, cols)
     for k in range(n_imu):
         t_us = 5_000_000 + 20_000 * k
-        out.append(rec("IMU", t_us, 0, 0.01, 0.0, -0.02, 0.1, -0.2, -9.8))
+        w.write("IMU", t_us, 0, 0.01, 0.0, -0.02, 0.1, -0.2, -9.8)
         if k % 5 == 0:
-            out.append(rec("BARO", t_us, 0, 95_000.0 - k, 15.0))
-            out.append(rec("ATT", t_us, 1.0, 2.0, 90.0))
+            w.write("BARO", t_us, 0, 95_000.0 - k, 15.0)
+            w.write("ATT", t_us, 1.0, 2.0, 90.0)
         if k % 10 == 0:
-            out.append(rec("GPS", t_us, 0, 3, 100_000_000 + t_us // 1000, 2200, 10, 1.2,
-                           int(-35.36e7), int(149.16e7), 600.0, 20.0, 90.0, -1.0))
-    return b"".join(out)
+            w.write("GPS", t_us, 0, 3, 100_000_000 + t_us // 1000, 2200, 10, 1.2, -35.36,
+                    149.16, 600.0, 20.0, 90.0, -1.0)
+    return buf.getvalue()
 
 
 def dataflash_boundaries(data: bytes) -> list[int]:

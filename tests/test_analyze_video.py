@@ -14,6 +14,7 @@ import cv2
 import numpy as np
 import pytest
 
+from datasets.logs.dataflash_writer import records_to_dataflash
 from datasets.records import CameraExposure, CameraFrame
 from runwaynav.cli import main
 from runwaynav.mavlink_out import TLOG_BOOT_OFFSET_NS, records_to_tlog
@@ -61,9 +62,15 @@ def approach(tmp_path_factory):
     assert counts["CAMERA_TRIGGER"] == len(frames) - len(LOST_TRIGGERS)
     plain = tmp / "plain.tlog"
     records_to_tlog(telemetry, plain)
+    dataflash = tmp / "flight.bin"  # the same flight as an autopilot's DataFlash log, CAM events
+    df_counts = records_to_dataflash(telemetry + kept, dataflash, boot_offset_ns=TLOG_BOOT_OFFSET_NS)
+    assert df_counts["CAM"] == counts["CAMERA_TRIGGER"]
+    # and as the simulator's own MCAP (with truth, on simulation time), without its images and
+    # fixes (the video is the camera here)
+    mcap = replace(result, records=telemetry + kept).write_mcap(tmp / "flight.mcap")
     camera = tmp / "wide.toml"
     camera.write_text(camera_to_toml(cam))
-    return {"frames": frames, "video": video, "tlog": tlog, "plain": plain,
+    return {"frames": frames, "video": video, "tlog": tlog, "plain": plain, "dataflash": dataflash, "mcap": mcap,
             "camera": str(camera), "result": result, "tmp": tmp,
             "true_offset_ms": (frames[0].t_ns + TLOG_BOOT_OFFSET_NS) / 1e6}
 
@@ -120,6 +127,36 @@ def test_the_fixes_are_fused_and_the_state_follows_the_truth(approach, analysed)
         assert abs(near[axis]["bias"]) < 1.0 and 0.0 < near[axis]["std"] < 2.0, (axis, near[axis])
     assert bins[(400.0, 500.0)]["frames"] == 0 and bins[(400.0, 500.0)]["detection_rate"] is None
     assert ve["fixes_compared"] >= 0.9 * v["detected"]
+
+
+@pytest.mark.parametrize("kind", ["dataflash", "mcap"])
+def test_dataflash_and_mcap_logs_give_the_same_clock_and_fixes(approach, analysed, kind):
+    """The same flight as a DataFlash ``.bin`` (IMU, BARO, GPS + GPA, CAM events) and as the
+    simulator's MCAP (its CameraExposure records, simulation time): the clock comes from their
+    exposures and the analysis equals the tlog's (the tlog and the .bin carry float32 values,
+    the MCAP float64; the MCAP's times are not shifted by the tlog's boot offset)."""
+    s_tlog, _, _ = analysed
+    out = approach["tmp"] / f"out_{kind}"
+    assert main(["analyze", str(approach[kind]), "--out", str(out), "--runway",
+                 "septfonds", "--video", str(approach["video"]), "--camera", approach["camera"],
+                 "--no-ekf"]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    c, ct = s["video"]["clock"], s_tlog["video"]["clock"]
+    assert c["mode"] == "camera_trigger" and c["triggers_in_log"] == ct["triggers_in_log"]
+    shift_ms = TLOG_BOOT_OFFSET_NS / 1e6 if kind == "mcap" else 0.0
+    assert c["offset_ms"] == pytest.approx(approach["true_offset_ms"] - shift_ms, abs=0.01)
+    assert (c["pairs_used"], c["pairs_rejected"]) == (ct["pairs_used"], ct["pairs_rejected"])
+    assert {k: v for k, v in c["pairing"].items() if k != "offset_ms"} == pytest.approx(
+        {k: v for k, v in ct["pairing"].items() if k != "offset_ms"}, abs=1e-6)
+    v, vt = s["video"], s_tlog["video"]
+    assert (v["frames"], v["processed"], v["detected"]) == (vt["frames"], vt["processed"],
+                                                          vt["detected"])
+    assert abs(v["fused"] - vt["fused"]) <= 2
+    near = {tuple(b["bin_m"]): b for b in v["vision_errors"]["bins"]}[(100.0, 200.0)]
+    near_t = {tuple(b["bin_m"]): b for b in vt["vision_errors"]["bins"]}[(100.0, 200.0)]
+    for axis in ("altitude_m", "lateral_m", "longitudinal_m"):
+        assert near[axis]["bias"] == pytest.approx(near_t[axis]["bias"], abs=0.005), axis
+        assert near[axis]["std"] == pytest.approx(near_t[axis]["std"], rel=0.05), axis
 
 
 def test_report_shows_the_clock_the_table_and_overlays(analysed):
