@@ -53,6 +53,7 @@ main script of a program using PROCESS mode needs the usual ``if __name__ == "__
 from __future__ import annotations
 
 import enum
+import itertools
 import logging
 import threading
 import time
@@ -62,9 +63,12 @@ from typing import Any, Callable
 
 import numpy as np
 
+from datasets.camera import Camera
 from datasets.errors import ConfigError, DatasetError, RunwaynavError
 from datasets.records import CameraExposure, Record, VisionFix
+from datasets.runway import Marker
 from datasets.video import ClockMap, FrameSource, LiveSource, VideoFrame
+from vision.warmup import WARM_UP_FILLS, synthetic_view
 
 log = logging.getLogger("runwaynav.camera")
 
@@ -119,8 +123,9 @@ class WorkerOptions:
             numba cache of ``vision.kernels``: 0.4-2.5 s measured on a first frame with a
             marker; 30-44 s in a fresh process whose cache is stale, which compiles them),
             which would otherwise be the first fix's latency and skip the frames behind it.
-            On the image given to ``start_detector``, else a black frame of the detector's
-            camera size (which warms less: no marker, the late stages do not run).
+            On the image given to ``start_detector``, then, unless the marker was found in it,
+            on synthetic views of the marker (:func:`vision.warmup.synthetic_view`; a frame
+            without the marker warms only the early stages).
     """
 
     camera_name: str = "cam0"
@@ -185,6 +190,8 @@ class WorkerStats:
         timings: :class:`FixTiming` of each fix (the last ``latency_window``).
         warm_up_ms: wall time of the detector's warm-up run (:meth:`CameraWorker.start_detector`),
             NaN when none ran.
+        warm_up_detected: whether the warm-up found the marker (so every stage of the detector
+            ran before the first frame), None when none ran.
     """
 
     captured: int
@@ -201,6 +208,7 @@ class WorkerStats:
     error: str | None
     timings: tuple[FixTiming, ...] = ()
     warm_up_ms: float = float("nan")
+    warm_up_detected: bool | None = None
 
     def stage_percentile_ms(self, stage: str, q: float) -> float:
         """Percentile ``q`` of one stage of :meth:`FixTiming.stages_ms` over the fixes; NaN
@@ -231,7 +239,7 @@ class WorkerStats:
             "stages_ms": {stage: {"p50": self.stage_percentile_ms(stage, 50),
                                   "p99": self.stage_percentile_ms(stage, 99)}
                           for stage in ("wait", "detect", "detect_cpu", "emit")},
-            "warm_up_ms": self.warm_up_ms,
+            "warm_up_ms": self.warm_up_ms, "warm_up_detected": self.warm_up_detected,
         }
 
 
@@ -395,6 +403,7 @@ class CameraWorker:
         self._late_ms_max = 0.0
         self._timings: deque[FixTiming] = deque(maxlen=options.latency_window)
         self._warm_up_ms = float("nan")
+        self._warm_up_detected: bool | None = None
         self._warmed = False
         self._detecting = False
         self._threads: list[threading.Thread] = []
@@ -407,28 +416,35 @@ class CameraWorker:
     def start_detector(self, warm_image: np.ndarray | None = None) -> None:
         """Start the detector process now (PROCESS mode) and warm the detector up
         (``options.warm_up``: one detection on ``warm_image``, e.g. the source's first frame,
-        else on a black frame), so that a later :meth:`start` of the capture does not wait for
-        either (``runwaynav live`` starts the capture when the telemetry has begun, and must
-        not stall then). Called by :meth:`start` if not before; once is enough."""
+        then, while none finds the marker, on synthetic views of it
+        (:func:`vision.warmup.synthetic_view`), so that every stage has run once), so that a
+        later :meth:`start` of the capture does not wait for either (``runwaynav live`` starts
+        the capture when the telemetry has begun, and must not stall then). Called by
+        :meth:`start` if not before; once is enough."""
         if self.options.mode is WorkerMode.PROCESS and self._proc is None:
             self._proc = _ProcessDetector(self._detector)
         if self._warmed or not self.options.warm_up:
             return
         self._warmed = True
-        image = warm_image
-        if image is None:
-            cam = getattr(getattr(self._detector, "camera", None), "intrinsics", None)
-            if cam is None:
-                return  # not a MarkerDetector: nothing known to warm it up with
-            image = np.zeros((int(cam.height_px), int(cam.width_px)), np.uint8)
+        camera = getattr(self._detector, "camera", None)
+        marker = getattr(self._detector, "marker", None)
+        views: Any = ()
+        if isinstance(camera, Camera) and isinstance(marker, Marker):
+            views = (synthetic_view(camera, marker, fill=f).image for f in WARM_UP_FILLS)
+        images = itertools.chain([] if warm_image is None else [warm_image], views)
         t0 = time.monotonic_ns()
-        if self._proc is not None:  # a process that does not answer is dead: say so now
-            self._proc.detect(image, timeout_s=WARM_UP_TIMEOUT_S)
-        else:
-            try:
-                self._detector.detect(image)
-            except Exception:  # the real frames will say what is wrong
-                log.exception("camera detector warm-up failed")
+        for image in images:  # the synthetic views until one is detected (every stage ran)
+            if self._proc is not None:  # a process that does not answer is dead: say so now
+                det = self._proc.detect(image, timeout_s=WARM_UP_TIMEOUT_S)
+            else:
+                try:
+                    det = self._detector.detect(image)
+                except Exception:  # the real frames will say what is wrong
+                    log.exception("camera detector warm-up failed")
+                    break
+            self._warm_up_detected = bool(getattr(det, "detected", False))
+            if self._warm_up_detected:
+                break
         self._warm_up_ms = (time.monotonic_ns() - t0) / 1e6
 
     def start(self) -> "CameraWorker":
@@ -513,7 +529,7 @@ class CameraWorker:
                                tuple(self._detect_ms), tuple(self._detect_cpu_ms),
                                self._late_ms_max, self._finished.is_set(),
                                None if self._error is None else str(self._error),
-                               tuple(self._timings), self._warm_up_ms)
+                               tuple(self._timings), self._warm_up_ms, self._warm_up_detected)
 
     # --- worker threads ----------------------------------------------------------------------
     def _emit(self, record: Record) -> int:

@@ -285,7 +285,7 @@ class _Counting:
     """The real detector, with the time and image of each call noted."""
 
     def __init__(self, detector):
-        self.inner, self.camera = detector, detector.camera
+        self.inner, self.camera, self.marker = detector, detector.camera, detector.marker
         self.calls = []  # (time.monotonic_ns() at the call, image)
 
     def detect(self, image):
@@ -308,16 +308,20 @@ def test_the_detector_is_warmed_up_before_the_first_frame_and_each_fix_has_its_s
     warm = cv2.imread(str(first), cv2.IMREAD_GRAYSCALE)
     opts = WorkerOptions(camera_name=camera.name, handoff=HandOff.BLOCK, realtime=False,
                          max_frames=4)
-    # warm-up on the given frame, before any capture, not counted as a processed frame
+    # warm-up on the given frame, before any capture, not counted as a processed frame; then
+    # on synthetic views of the marker only if the marker was not found in it
     counting = _Counting(det)
     w = CameraWorker(ImageFolderSource(approach["folder"]), counting, opts)
     w.start_detector(warm)
-    assert len(counting.calls) == 1 and counting.calls[0][1] is warm
+    assert counting.calls[0][1] is warm
+    n_warm = len(counting.calls)
+    assert n_warm == 1 if det.detect(warm).detected else n_warm > 1
     with w:
         assert w.wait(120.0)
         w.get()
         s = w.stats()
-    assert s.processed == 4 and len(counting.calls) == 5 and s.warm_up_ms > 0
+    assert s.processed == 4 and len(counting.calls) == n_warm + 4 and s.warm_up_ms > 0
+    assert s.warm_up_detected and s.summary()["warm_up_detected"] is True
     assert s.detected >= 2 and len(s.timings) == s.detected
     for t in s.timings:
         assert counting.calls[0][0] < t.capture_ns <= t.start_ns <= t.done_ns <= t.emitted_ns
@@ -328,19 +332,21 @@ def test_the_detector_is_warmed_up_before_the_first_frame_and_each_fix_has_its_s
     assert set(summary) == {"wait", "detect", "detect_cpu", "emit"}
     assert summary["detect"]["p50"] == pytest.approx(
         float(np.percentile([t.stages_ms()["detect"] for t in s.timings], 50)))
-    # without an image: a black frame of the detector's camera size; warm_up=False: none
+    # without an image: a synthetic view of the marker (vision.warmup), in which it is found,
+    # so every stage ran; warm_up=False: none
     counting = _Counting(det)
     w = CameraWorker(ImageFolderSource(approach["folder"]), counting, opts)
     w.start_detector()
     shape = (int(camera.intrinsics.height_px), int(camera.intrinsics.width_px))
-    assert counting.calls[0][1].shape == shape and not counting.calls[0][1].any()
+    assert len(counting.calls) == 1 and counting.calls[0][1].shape == shape
+    assert det.detect(counting.calls[0][1]).detected and w.stats().warm_up_detected
     w.close()
     counting = _Counting(det)
     with CameraWorker(ImageFolderSource(approach["folder"]), counting,
                       replace(opts, warm_up=False, max_frames=2)) as w:
         assert w.wait(120.0)
         assert len(counting.calls) == w.stats().processed == 2
-        assert np.isnan(w.stats().warm_up_ms)
+        assert np.isnan(w.stats().warm_up_ms) and w.stats().warm_up_detected is None
 
 
 def test_the_summary_breaks_the_camera_latency_down(approach, tmp_path):
