@@ -11,7 +11,10 @@ Baselines in the same run: GTSAM preintegration of the same IMU samples alone, a
 (``fusion.ekf``) on the same records (CPU ratio graph / EKF). The update time is the thread CPU
 time from the batch to the new estimate in the output predictor; the marginalisation of the
 nodes leaving the window (with the covariances they publish, and the newest node's marginal for
-the gates) follows it and is timed on its own.
+the gates) follows it and is timed on its own. A/B in the same process: the same replay with
+``linearize_from_gate`` off (GTSAM linearises the predicted measurements' Python factors, the
+path before 2026-12-15) and on, interleaved: per variant the replay's process CPU time (best
+of ``AB_PAIRS``) and the updates' thread CPU (total, median, p99; medians over the pairs).
 
 **Accuracy.** The built-in ``septfonds-gnss-loss`` (2 km to 50 m, GNSS lost 600 m before the
 threshold): per distance bin the 95th percentile of the altitude and lateral errors of the raw vision
@@ -43,6 +46,7 @@ from fusion.outputs import SmoothedState, StateEstimate
 
 FLIGHT_S = 60.0
 MC_SEEDS = 8
+AB_PAIRS = 3
 
 
 def _cameras(sc):
@@ -56,6 +60,15 @@ def _rss_mb() -> float:
             return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 1e6
     except (OSError, ValueError, IndexError):
         return float("nan")
+
+
+def _replay(options: FusionOptions, sc, res) -> tuple[float, NavigationFilter]:
+    """Process CPU time of one replay of ``res.records`` through a new filter, and the filter."""
+    f = NavigationFilter(options, sc.runway, res.metadata, _cameras(sc))
+    c0 = time.process_time()
+    for r in res.records:
+        f.push(r)
+    return time.process_time() - c0, f
 
 
 def _speed() -> None:
@@ -125,6 +138,23 @@ def _speed() -> None:
     if ekf_cpu is not None:
         print(f"  baseline: EKF (fusion.ekf) on the same records {ekf_cpu:.2f} s CPU "
               f"({flown / ekf_cpu:.1f}x real time; graph/EKF CPU = {cpu / ekf_cpu:.2f})")
+    # A/B: the predicted measurements frozen from the gate's Jacobians (default) against GTSAM
+    # linearising their Python factors (the path before), interleaved so both see the same load
+    runs: dict[bool, list[tuple[float, float, float, float]]] = {False: [], True: []}
+    for _ in range(AB_PAIRS):
+        for gate in (False, True):
+            c, fab = _replay(replace(FusionOptions(), linearize_from_gate=gate), sc, res)
+            s = evaluation.latency_summary(fab.update_cpu_ms)
+            runs[gate].append((c, sum(fab.update_cpu_ms) / 1e3, s["median"], s["p99"]))
+    fig = {k: (min(r[0] for r in v), *np.median(np.array([r[1:] for r in v]), axis=0)) for k, v in runs.items()}
+    for gate, label in ((False, "off (GTSAM linearises)"), (True, "on (default)          ")):
+        c, tot, med, p99 = fig[gate]
+        print(f"  A/B linearize_from_gate {label}: replay CPU {c:.2f} s best of {AB_PAIRS} "
+              f"({', '.join(f'{r[0]:.2f}' for r in runs[gate])}), update CPU total {tot:.3f} s, "
+              f"median {med:.2f} ms, p99 {p99:.2f} ms")
+    off, on = fig[False], fig[True]
+    print(f"  A/B ratio off/on: replay CPU {off[0] / on[0]:.2f}, update CPU total {off[1] / on[1]:.2f}, "
+          f"median {off[2] / on[2]:.2f}, p99 {off[3] / on[3]:.2f} (load average {os.getloadavg()[0]:.1f})")
 
 
 def _vision_errors(res, sc):

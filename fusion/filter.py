@@ -99,7 +99,10 @@ from fusion.predicted import (
 from fusion.outputs import (
     AidStatus, FilterEvent, Output, Reason, Sensor, SmoothedState, StateEstimate,
 )
-from fusion.timeline import NS, ImuRejection, Node, PendingBuffer, Placement, Timeline, Verdict
+from fusion.timeline import (
+    MAX_ANGULAR_RATE_RADPS, MAX_SPECIFIC_FORCE_MPS2, NS, ImuRejection, Node, PendingBuffer, Placement,
+    Timeline, Verdict,
+)
 
 log = logging.getLogger("runwaynav.fusion")
 
@@ -913,7 +916,14 @@ class NavigationFilter:
         else:
             bias_key = {"z": Z, "l": L, "e": E, "g": G, None: lambda _: None}[kind](i)
             extra = {}
-        factor = PredictedTerm(X(i), V(i), B(i), bias_key, offset, pose_model, z, noise, nav)
+        # the gate's linearisation at the anchor's estimate: the smoother freezes the factor
+        # there (linearize_once) without evaluating the model again (SmootherGraph.frozen)
+        lin = None
+        if bias_key is None:
+            lin = (h - z, (jac["x"], jac["v"], jac["b"]))
+        elif J_b is not None:
+            lin = (h - z, (jac["x"], jac["v"], jac["b"], J_b))
+        factor = PredictedTerm(X(i), V(i), B(i), bias_key, offset, pose_model, z, noise, nav, lin)
         self._seen[m.key] = m.t_ns
         self._gate_and_queue(m, _Model(z - h, jac, R, factor, extra), out)
 
@@ -1139,8 +1149,6 @@ class NavigationFilter:
         integrate: ``s`` itself, or while a sensor is faulty its bridge (the raw sample counted
         rejected, ``imu_fault``). A sensor declared faulty re-initialises the filter from the
         aids with the bridge's noise (the state since the fault's onset is not trusted)."""
-        from fusion.timeline import MAX_ANGULAR_RATE_RADPS, MAX_SPECIFIC_FORCE_MPS2
-
         mon = self._imu_mon
         latest = self.timeline.imu.latest_t_ns
         f, w = s.f_BinB_mps2, s.omega_BinB_radps

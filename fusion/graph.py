@@ -40,7 +40,10 @@ happen (start-up, a relinearisation deep in the window). Once the newest margina
 (:attr:`SmootherGraph.converged`), each Python measurement factor (not the robust ones) is
 linearised once at the current estimate and enters as a C++ ``LinearContainerFactor``
 (:meth:`SmootherGraph.linearized`), the first-order model ``A (x - x0) + b`` in the tangent
-space at ``x0``.
+space at ``x0``. The predicted measurements (``fusion.predicted``) are frozen from the Jacobians
+their innovation gate already computed at that same estimate (:meth:`SmootherGraph.frozen`,
+``FusionOptions.linearize_from_gate``): the same linear factor without evaluating the sensor
+models a second time.
 
 The smoother is :class:`FixedLagIsam2`: a plain ``gtsam.ISAM2`` whose elimination order is
 constrained to time order, so the nodes leaving the window are leaves of the Bayes tree and
@@ -79,7 +82,7 @@ import gtsam
 import numpy as np
 
 from fusion.options import FusionOptions, ImuNoise
-from fusion.predicted import PredictedTerm, predicted_group_factor
+from fusion.predicted import PredictedTerm, predicted_group_factor, stacked_linearization
 from fusion.timeline import NS, Interval, Node, Timeline
 
 
@@ -535,6 +538,7 @@ class SmootherGraph:
         self._pim_cache: dict[tuple[int, bytes], tuple[gtsam.PreintegratedCombinedMeasurements, int]] = {}
         self.newest_committed: Node | None = None
         self.newest_cov: NodeCovariance | None = None
+        self._converged: tuple[NodeCovariance, bool] | None = None  # :attr:`converged` of a marginal
         self._cov_t_ns: int | None = None
         self.update_times_s: deque[float] = deque(maxlen=10_000)  # the latest updates' wall time
         self.removed_factors = 0  # factor slots removed by interval splits (diagnostics)
@@ -700,12 +704,10 @@ class SmootherGraph:
     def add_factor(self, factor: gtsam.NonlinearFactor | PredictedTerm, tag: object) -> None:
         """Queue a measurement factor; a :class:`~fusion.predicted.PredictedTerm` is stacked at
         commit with the other terms of its anchor (one Python factor per anchor and update)."""
-        if isinstance(factor, PredictedTerm):
-            if factor.stackable:
-                self.batch.predicted.append((factor, tag))
-                return
-            factor = factor.factor()
-        self.batch.factors.append((factor, tag))
+        if isinstance(factor, PredictedTerm) and factor.stackable:
+            self.batch.predicted.append((factor, tag))
+            return
+        self.batch.factors.append((factor, tag))  # a vector PredictedTerm: its factor at commit
 
     def drop_factors(self) -> list[object]:
         """Forget the queued measurement factors; returns their tags."""
@@ -721,35 +723,40 @@ class SmootherGraph:
         cov = self.newest_cov
         if cov is None or not self.options.linearize_once:
             return False
+        hit = self._converged
+        if hit is not None and hit[0] is cov:  # the marginal changes every covariance_period_s
+            return hit[1]
         o = self.options
         d = np.diag(cov.pose)
-        return bool(np.all(d[:3] <= math.radians(o.linearize_once_rotation_sigma_deg) ** 2)
-                    and np.all(d[3:] <= o.linearize_once_position_sigma_m ** 2))
+        ok = bool(np.all(d[:3] <= math.radians(o.linearize_once_rotation_sigma_deg) ** 2)
+                  and np.all(d[3:] <= o.linearize_once_position_sigma_m ** 2))
+        self._converged = (cov, ok)
+        return ok
 
     def _key_value(self, key: int, values: gtsam.Values) -> None:
         """Insert the current estimate of ``key`` into ``values``."""
         c, n = chr(key >> 56), key & _INDEX_MASK  # gtsam.Symbol's layout, without the object
         if c == "c":
-            values.insert(key, self.correction(n))
+            values.insert(j=key, pose3=self.correction(n))
             return
         if c == "w":
-            values.insert(key, np.asarray(self.value_at(n // MAX_BIAS_CAMERAS).wb[n % MAX_BIAS_CAMERAS], float))
+            values.insert(j=key, vector=np.asarray(self.value_at(n // MAX_BIAS_CAMERAS).wb[n % MAX_BIAS_CAMERAS], float))
             return
         v = self.value_at(n)
         if c == "x":
-            values.insert(key, v.pose)
+            values.insert(j=key, pose3=v.pose)
         elif c == "v":
-            values.insert(key, np.asarray(v.vel, float))
+            values.insert(j=key, vector=np.asarray(v.vel, float))
         elif c == "b":
-            values.insert(key, v.bias)
+            values.insert(j=key, constant_bias=v.bias)
         elif c == "z":
-            values.insert(key, np.array([v.zb]))
+            values.insert(j=key, vector=np.array([v.zb]))
         elif c == "g":
-            values.insert(key, np.asarray(v.gb, float))
+            values.insert(j=key, vector=np.asarray(v.gb, float))
         elif c == "l":
-            values.insert(key, np.asarray(v.ilsb[:1], float))
+            values.insert(j=key, vector=np.asarray(v.ilsb[:1], float))
         elif c == "e":
-            values.insert(key, np.asarray(v.ilsb[1:], float))
+            values.insert(j=key, vector=np.asarray(v.ilsb[1:], float))
         else:
             raise ValueError(f"no estimate for key {gtsam.DefaultKeyFormatter(key)}")
 
@@ -761,6 +768,32 @@ class SmootherGraph:
         for key in factor.keys():
             self._key_value(key, values)
         return gtsam.LinearContainerFactor(factor.linearize(values), values)
+
+    def frozen(self, terms: list[PredictedTerm], values: gtsam.Values) -> gtsam.NonlinearFactor:
+        """The predicted ``terms`` (one vector term, or the stackable terms of one anchor) as a
+        ``LinearContainerFactor`` linearised at the current estimate from the Jacobians the gate
+        computed there (:attr:`PredictedTerm.lin`, :func:`fusion.predicted.stacked_linearization`):
+        the same linear factor as :meth:`linearized` of their nonlinear factor, without a
+        second evaluation of the sensor models (one constant callback instead of the models,
+        the prediction and the chain rule again; ``docs/fusion.md`` has the figures). The
+        estimates of the keys are added to ``values`` (shared by the factors of one commit).
+
+        The gate and this linearisation see the same estimate: both read it through
+        :meth:`value_at`, which changes only at an update, and a term is gated and committed
+        between the same two updates (a failed update drops the batch)."""
+        keys, jac, e, noise = stacked_linearization(terms)
+        for key in keys:
+            if not values.exists(key):
+                self._key_value(key, values)
+
+        def error(this: gtsam.CustomFactor, v: gtsam.Values, jacobians) -> np.ndarray:
+            # called once, by the linearize() below, at ``values`` (the gate's estimate)
+            if jacobians is not None:
+                for j, J in enumerate(jac):
+                    jacobians[j] = J
+            return e
+
+        return gtsam.LinearContainerFactor(gtsam.CustomFactor(noise, keys, error).linearize(values), values)
 
     def _measurement_factor(self, factor: gtsam.NonlinearFactor, freeze: bool) -> gtsam.NonlinearFactor:
         if freeze and isinstance(factor, gtsam.CustomFactor):
@@ -798,21 +831,21 @@ class SmootherGraph:
         for i, v in b.values.items():
             n_stamps = len(stamps)
             s = self.stamp(b.nodes[i].t_ns)
-            values.insert(X(i), v.pose)
-            values.insert(V(i), v.vel)
-            values.insert(B(i), v.bias)
-            values.insert(Z(i), np.array([v.zb]))
+            values.insert(j=X(i), pose3=v.pose)
+            values.insert(j=V(i), vector=v.vel)
+            values.insert(j=B(i), constant_bias=v.bias)
+            values.insert(j=Z(i), vector=np.array([v.zb]))
             stamps.update({X(i): s, V(i): s, B(i): s, Z(i): s})
             if with_g:
-                values.insert(G(i), np.asarray(v.gb, float))
+                values.insert(j=G(i), vector=np.asarray(v.gb, float))
                 stamps[G(i)] = s
             if with_ils:
-                values.insert(L(i), np.asarray(v.ilsb[:1], float))
-                values.insert(E(i), np.asarray(v.ilsb[1:], float))
+                values.insert(j=L(i), vector=np.asarray(v.ilsb[:1], float))
+                values.insert(j=E(i), vector=np.asarray(v.ilsb[1:], float))
                 stamps[L(i)] = s
                 stamps[E(i)] = s
             for j in cams:
-                values.insert(W(i, j), np.asarray(v.wb[j], float))
+                values.insert(j=W(i, j), vector=np.asarray(v.wb[j], float))
                 stamps[W(i, j)] = s
             if len(stamps) > n_stamps:
                 times.update(dict.fromkeys(list(stamps)[n_stamps:], b.nodes[i].t_ns))
@@ -820,7 +853,7 @@ class SmootherGraph:
             graph.add(f)
         for j in sorted(self._new_corrections):
             value, cov = self.corrections[j]
-            values.insert(C(j), value)
+            values.insert(j=C(j), pose3=value)
             graph.add(gtsam.PriorFactorPose3(C(j), value, gtsam.noiseModel.Gaussian.Covariance(cov)))
         n_corr = len(self._new_corrections)
         newest_stamp = self.stamp(timeline.newest.t_ns)
@@ -852,13 +885,23 @@ class SmootherGraph:
                     W(a.index, j), W(c.index, j), np.zeros(6),
                     gtsam.noiseModel.Isotropic.Sigma(6, max(w_rate * np.sqrt(dt), 1e-9))))
         freeze = self.converged
+        from_gate = freeze and self.options.linearize_from_gate
+        lin_values = gtsam.Values()  # the linearisation point of the frozen factors
         for f, _ in b.factors:
+            if isinstance(f, PredictedTerm):
+                if from_gate and f.lin is not None and not isinstance(f.noise, gtsam.noiseModel.Robust):
+                    graph.add(self.frozen([f], lin_values))
+                    continue
+                f = f.factor()
             graph.add(self._measurement_factor(f, freeze))
         groups: dict[int, list[PredictedTerm]] = {}
         for term, _ in b.predicted:
             groups.setdefault(term.x_key, []).append(term)
         for terms in groups.values():
-            graph.add(self._measurement_factor(predicted_group_factor(terms), freeze))
+            if from_gate and all(t.lin is not None for t in terms):
+                graph.add(self.frozen(terms, lin_values))
+            else:
+                graph.add(self._measurement_factor(predicted_group_factor(terms), freeze))
         newest = timeline.newest
         try:
             self.smoother.update(graph, values, stamps, list(b.removals), times, False)

@@ -35,6 +35,7 @@ Pure numpy: no GTSAM, no filter state; :class:`fusion.filter.NavigationFilter` a
 """
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass
 
@@ -76,6 +77,10 @@ class ImuFault:
     detail: str
 
 
+def _fmt(v: tuple[float, ...]) -> str:
+    return ", ".join(f"{x:.6g}" for x in v)
+
+
 class _Channel:
     """The checks of one 3-axis sensor."""
 
@@ -84,7 +89,7 @@ class _Channel:
         self.name, self.o, self.unit = name, o, unit
         self.full_range, self.limit = full_range, limit
         self.stuck_check = stuck_check
-        self.last: np.ndarray | None = None
+        self.last: tuple[float, float, float] | None = None
         self.same_n = 0
         self.same_t0 = 0
         self.sat_n = 0
@@ -99,34 +104,36 @@ class _Channel:
         self.bridge_value = np.zeros(3)
 
     def _checks(self, t: int, v: np.ndarray) -> tuple[str, int, str] | None:
+        # plain floats: three numpy calls per sample and sensor cost more than the checks (the
+        # monitor was 10-17 % of a replay's CPU); the detail text only when a check fires
         o = self.o
-        if self.last is not None and np.array_equal(v, self.last):
+        x, y, z = vt = tuple(v.tolist())
+        if vt == self.last:  # float equality: -0.0 == 0.0, NaN never repeats
             self.same_n += 1
         else:
             self.same_n, self.same_t0 = 1, t
-        self.last = v
-        if np.any(np.abs(v) >= o.saturation_fraction * self.full_range):
+        self.last = vt
+        sat = o.saturation_fraction * self.full_range
+        if abs(x) >= sat or abs(y) >= sat or abs(z) >= sat:
             if self.sat_n == 0:
                 self.sat_t0 = t
             self.sat_n += 1
         else:
             self.sat_n = 0
-        peak = float(np.max(np.abs(v)))
-        norm = peak * float(np.linalg.norm(v / peak)) if 0.0 < peak < 1e150 else peak  # no overflow
+        norm = math.hypot(x, y, z)  # scaled: no overflow; NaN unless an axis is infinite
         if norm > self.limit:
             if self.high_t0 is None:
                 self.high_t0 = t
         else:
             self.high_t0 = None
-        values = ", ".join(f"{x:.6g}" for x in v)
         if self.stuck_check and o.stuck_samples > 0 and self.same_n >= o.stuck_samples:
-            return ("stuck", self.same_t0, f"{self.same_n} bit-identical samples ({values}) "
+            return ("stuck", self.same_t0, f"{self.same_n} bit-identical samples ({_fmt(vt)}) "
                     f"{self.unit} since t={self.same_t0} ns")
         if o.saturation_samples > 0 and self.sat_n >= o.saturation_samples:
             return ("saturated", self.sat_t0, f"{self.sat_n} samples at the range limit "
-                    f"({values}; range {self.full_range:g} {self.unit}) since t={self.sat_t0} ns")
+                    f"({_fmt(vt)}; range {self.full_range:g} {self.unit}) since t={self.sat_t0} ns")
         if self.high_t0 is not None and t - self.high_t0 >= o.implausible_hold_s * NS:
-            return ("implausible", self.high_t0, f"|{values}| = {norm:.4g} {self.unit} above "
+            return ("implausible", self.high_t0, f"|{_fmt(vt)}| = {norm:.4g} {self.unit} above "
                     f"{self.limit:g} {self.unit} for {(t - self.high_t0) / NS:.2f} s "
                     f"(longer than {o.implausible_hold_s:g} s)")
         return None

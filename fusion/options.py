@@ -309,6 +309,11 @@ class FusionOptions:
             ~1 deg / 1 m (below 1e-3 m in every model of ``fusion.factors``); marginalisation
             fixes the linearisation of every factor anyway once its node leaves the window.
         linearize_once_rotation_sigma_deg, linearize_once_position_sigma_m: those thresholds.
+        linearize_from_gate: with ``linearize_once``, the predicted measurements (baro, ILS,
+            GNSS; ``fusion.predicted``) are frozen from the Jacobians their innovation gate
+            computed at the same estimate (``fusion.graph.SmootherGraph.frozen``: the same
+            linear factor, no second evaluation of the models); ``False``: GTSAM linearises
+            their Python factors (the reference, and the benchmark's baseline).
         smoothed_covariance_period_s: compute the marginal pose/velocity covariances of the grid
             nodes on multiples of this period as they leave the window (for NEES; ~1 ms per
             node); 0 switches it off.
@@ -376,6 +381,7 @@ class FusionOptions:
     linearize_once: bool = True
     linearize_once_rotation_sigma_deg: float = 3.0
     linearize_once_position_sigma_m: float = 5.0
+    linearize_from_gate: bool = True
     imu_monitor: ImuMonitorOptions = field(default_factory=ImuMonitorOptions)
     ils_stuck_samples: int = 10
     ils_stuck_min_s: float = 0.9
@@ -560,6 +566,7 @@ class _Fusion(config.Schema):
     linearize_once: bool = True
     linearize_once_rotation_sigma_deg: float = pydantic.Field(3.0, gt=0, le=180, allow_inf_nan=False)
     linearize_once_position_sigma_m: float = pydantic.Field(5.0, gt=0, le=1e4, allow_inf_nan=False)
+    linearize_from_gate: bool = True
     imu_monitor: _ImuMonitor = _ImuMonitor()
     ils_stuck_samples: int = pydantic.Field(10, ge=0, le=100_000)
     ils_stuck_min_s: float = pydantic.Field(0.9, ge=0, le=3600, allow_inf_nan=False)
@@ -610,6 +617,7 @@ def load_fusion_options(path: str | Path) -> FusionOptions:
             linearize_once=s.linearize_once,
             linearize_once_rotation_sigma_deg=s.linearize_once_rotation_sigma_deg,
             linearize_once_position_sigma_m=s.linearize_once_position_sigma_m,
+            linearize_from_gate=s.linearize_from_gate,
             imu_monitor=ImuMonitorOptions(**s.imu_monitor.model_dump()),
             ils_stuck_samples=s.ils_stuck_samples, ils_stuck_min_s=s.ils_stuck_min_s,
             ils_consistency_window=s.ils_consistency_window,

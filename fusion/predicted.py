@@ -210,7 +210,14 @@ class PredictedTerm:
     the other terms of the same anchor in one smoother update).
 
     With ``nav`` the model is a :data:`NavModel` (vector measurements: GNSS, vision; never
-    stacked) and ``z_key`` its additive sensor-error state."""
+    stacked) and ``z_key`` its additive sensor-error state.
+
+    ``lin`` is the term's linearisation where the filter gated it, at the anchor's current
+    estimate (the Jacobians the gate computed anyway): ``(e, (J_X, J_V, J_B[, J_K]))`` with
+    ``e = h - z`` (k,) and one Jacobian per key of ``x_key, v_key, b_key[, z_key]``. The smoother
+    uses it (:func:`stacked_linearization`) to freeze the term at that same estimate
+    (``FusionOptions.linearize_once``) without evaluating the model again; ``None``: not
+    available, the factor is linearised by GTSAM."""
 
     x_key: int
     v_key: int
@@ -221,6 +228,11 @@ class PredictedTerm:
     z: F64
     noise: gtsam.noiseModel.Base
     nav: bool = False
+    lin: tuple[F64, tuple[F64, ...]] | None = None
+
+    @property
+    def keys(self) -> list[int]:
+        return [self.x_key, self.v_key, self.b_key] + ([self.z_key] if self.z_key is not None else [])
 
     @property
     def stackable(self) -> bool:
@@ -231,6 +243,47 @@ class PredictedTerm:
     def factor(self) -> gtsam.NonlinearFactor:
         return _anchor_factor(self.x_key, self.v_key, self.b_key, self.z_key, self.offset,
                               self.model, self.z, self.noise, self.nav)
+
+
+def stacked_linearization(terms: list[PredictedTerm]) -> tuple[list[int], list[F64], F64, gtsam.noiseModel.Base]:
+    """``(keys, Jacobians per key, e, noise)`` of the terms' gate linearisations
+    (:attr:`PredictedTerm.lin`, all present) stacked into one factor: one term alone keeps its
+    own noise model; several (the :attr:`~PredictedTerm.stackable` terms of one anchor, as
+    :func:`predicted_group_factor`) get ``Diagonal(sigma_1, ..., sigma_n)`` and the union of
+    their keys (``x, v, b`` then the additive states in order of appearance), a key a term
+    does not have contributing zero columns to its rows. The linear model of
+    :func:`predicted_group_factor` at the same estimate, without evaluating a sensor model."""
+    if any(t.lin is None for t in terms):
+        raise ValueError("stacked_linearization: a term has no linearisation")
+    if len(terms) == 1:
+        t = terms[0]
+        e, jac = np.asarray(t.lin[0], float).reshape(-1), [np.asarray(J, float) for J in t.lin[1]]
+        if len(jac) != len(t.keys) or any(J.shape[0] != e.shape[0] for J in jac):
+            raise ValueError(f"stacked_linearization: {len(jac)} Jacobians for {len(t.keys)} keys, "
+                             f"rows {[J.shape[0] for J in jac]} for {e.shape[0]} residuals")
+        return t.keys, jac, e, t.noise
+    t0 = terms[0]
+    base = [t0.x_key, t0.v_key, t0.b_key]
+    keys = list(base)
+    for t in terms:
+        if [t.x_key, t.v_key, t.b_key] != base or not t.stackable:
+            raise ValueError("stacked_linearization: terms of one anchor, scalar, not robust")
+        if t.z_key is not None and t.z_key not in keys:
+            keys.append(t.z_key)
+    n = len(terms)
+    lins = [t.lin for t in terms]
+    jac = [np.concatenate([J[c] for _, J in lins]) for c in range(3)]  # (n, 6), (n, 3), (n, 6)
+    if jac[0].shape != (n, 6) or jac[1].shape != (n, 3) or jac[2].shape != (n, 6):
+        raise ValueError("stacked_linearization: a term's Jacobians are not one row each")
+    e = np.concatenate([np.asarray(err, float).reshape(-1) for err, _ in lins])
+    for extra in keys[3:]:
+        J_k = np.zeros((n, 1))
+        for r, t in enumerate(terms):
+            if t.z_key == extra:
+                J_k[r, 0] = t.lin[1][3][0, 0]
+        jac.append(J_k)
+    sigmas = np.array([float(t.noise.sigmas()[0]) for t in terms])
+    return keys, jac, e, gtsam.noiseModel.Diagonal.Sigmas(sigmas)
 
 
 def predicted_group_factor(terms: list[PredictedTerm]) -> gtsam.NonlinearFactor:

@@ -456,11 +456,13 @@ def test_options_from_toml(tmp_path):
     more = tmp_path / "more.toml"
     more.write_text('gnss_attachment = "split"\nvision_attachment = "predict"\nexposure_nodes = true\n'
                     'vision_bias = true\nvision_bias_fraction = 0.3\nvision_bias_tau_s = 20.0\n'
-                    'linearize_once = false\nlinearize_once_rotation_sigma_deg = 2.0\n')
+                    'linearize_once = false\nlinearize_once_rotation_sigma_deg = 2.0\n'
+                    'linearize_from_gate = false\n')
     o = load_fusion_options(more)
     assert (o.gnss_attachment.value, o.vision_attachment.value, o.exposure_nodes) == ("split", "predict", True)
     assert o.vision_bias_states and (o.vision_bias_fraction, o.vision_bias_tau_s) == (0.3, 20.0)
     assert not o.linearize_once and o.linearize_once_rotation_sigma_deg == 2.0
+    assert not o.linearize_from_gate and FusionOptions().linearize_from_gate
     for text, key in (("lagg_s = 1\n", "lagg_s"), ("[baro]\ngate_sigma = -1\n", "baro.gate_sigma"),
                       ("node_spacing_s = 1.5\n", "node_spacing_s"), ('[imu]\ngrade = "magic"\n', "imu.grade"),
                       ("vision_bias_fraction = 1.0\n", "vision_bias_fraction"),
@@ -776,3 +778,57 @@ def test_cached_preintegration_is_bitwise_the_one_from_scratch(noiseless):
         assert np.array_equal(cached.deltaPij(), fresh.deltaPij())
         assert np.array_equal(cached.deltaVij(), fresh.deltaVij())
         assert np.array_equal(cached.deltaRij().matrix(), fresh.deltaRij().matrix())
+
+
+def test_frozen_factor_from_the_gate_jacobians_equals_the_linearised_factor(monkeypatch):
+    """``linearize_once`` without a second model evaluation: at every commit after convergence
+    the ``LinearContainerFactor`` built from the Jacobians the gate computed
+    (``SmootherGraph.frozen``) equals GTSAM's linearisation of the nonlinear factor at the
+    estimate the commit sees (the stacked baro / ILS terms with their Z, L, E states, the GNSS
+    position with its G state, the GNSS velocity): the gate and the commit see one estimate."""
+    from collections import Counter
+
+    from fusion.graph import SmootherGraph
+    from fusion.predicted import predicted_group_factor
+
+    seen: Counter = Counter()
+    original = SmootherGraph.frozen
+
+    def checked(self, terms, values):
+        lin = original(self, terms, values)
+        nonlinear = predicted_group_factor(terms) if terms[0].stackable else terms[0].factor()
+        ref = self.linearized(nonlinear)
+        assert list(lin.keys()) == list(ref.keys())
+        A1, b1 = lin.linearize(values).jacobian()
+        A2, b2 = ref.linearize(values).jacobian()
+        np.testing.assert_allclose(A1, A2, rtol=1e-9, atol=1e-9 * np.abs(A2).max())
+        np.testing.assert_allclose(b1, b2, rtol=1e-9, atol=1e-9 * max(np.abs(b2).max(), 1.0))
+        seen["stacked" if terms[0].stackable else f"vector {len(lin.keys())} keys"] += 1
+        return lin
+
+    monkeypatch.setattr(SmootherGraph, "frozen", checked)
+    res = simulate(_scenario(700.0), seed=4)
+    f, outs = _run(res)
+    # the stacked scalar terms, the GNSS position (x, v, b, g) and velocity (x, v, b)
+    assert seen["stacked"] > 20 and seen["vector 4 keys"] > 5 and seen["vector 3 keys"] > 5, seen
+    assert f.counts["gnss"]["fused"] > 10
+
+
+def test_stacked_linearization_needs_every_term_linearised():
+    from fusion.predicted import PredictedTerm, stacked_linearization
+
+    off = ImuOffset(np.eye(3), np.zeros(3), 0.1, np.array([0, 0, 9.81]), np.zeros(3))
+    keys = [gtsam.symbol(c, 1) for c in "xvbz"]
+    noise = gtsam.noiseModel.Isotropic.Sigma(1, 0.5)
+    jac = (np.ones((1, 6)), np.ones((1, 3)), np.ones((1, 6)), np.ones((1, 1)))
+    with_lin = PredictedTerm(*keys, off, None, np.zeros(1), noise, lin=(np.array([0.2]), jac))
+    without = PredictedTerm(*keys, off, None, np.zeros(1), noise)
+    k, J, e, n = stacked_linearization([with_lin, with_lin])
+    assert k == keys and [a.shape for a in J] == [(2, 6), (2, 3), (2, 6), (2, 1)]
+    np.testing.assert_array_equal(e, [0.2, 0.2])
+    np.testing.assert_array_equal(n.sigmas(), [0.5, 0.5])
+    with pytest.raises(ValueError, match="no linearisation"):
+        stacked_linearization([with_lin, without])
+    short = PredictedTerm(*keys, off, None, np.zeros(1), noise, lin=(np.array([0.2]), jac[:3]))
+    with pytest.raises(ValueError, match="3 Jacobians for 4 keys"):
+        stacked_linearization([short])

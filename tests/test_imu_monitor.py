@@ -4,7 +4,10 @@ import dataclasses
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
+from fusion import imu_monitor
 from fusion.factors.ils import IlsBeamMonitor
 from fusion.imu_monitor import AidRejectionMonitor, ImuMonitor, bridge_noise
 from fusion.options import FusionOptions, ImuMonitorOptions, ImuNoise
@@ -295,3 +298,62 @@ def test_a_gyro_stuck_for_3_s_at_a_small_rate_is_bridged_then_integrated_again()
     assert out.counts["imu"]["rejected"]["imu_fault"] < 1000  # 6.1 s to 11 s at 200 Hz
     last = out.estimates[-1]
     assert np.linalg.norm(last.p_BinN_m - nom.truth[last.t_ns].p_BinN_m) < 0.3
+
+
+class _NumpyChannel(imu_monitor._Channel):
+    """The checks in their first, numpy formulation: the reference of the plain-float one."""
+
+    def _checks(self, t, v):
+        o = self.o
+        last = None if self.last is None else np.array(self.last)
+        if last is not None and np.array_equal(v, last):
+            self.same_n += 1
+        else:
+            self.same_n, self.same_t0 = 1, t
+        self.last = tuple(v.tolist())
+        if np.any(np.abs(v) >= o.saturation_fraction * self.full_range):
+            if self.sat_n == 0:
+                self.sat_t0 = t
+            self.sat_n += 1
+        else:
+            self.sat_n = 0
+        peak = float(np.max(np.abs(v)))
+        norm = peak * float(np.linalg.norm(v / peak)) if 0.0 < peak < 1e150 else peak
+        if norm > self.limit:
+            if self.high_t0 is None:
+                self.high_t0 = t
+        else:
+            self.high_t0 = None
+        if self.stuck_check and o.stuck_samples > 0 and self.same_n >= o.stuck_samples:
+            return ("stuck", self.same_t0, "")
+        if o.saturation_samples > 0 and self.sat_n >= o.saturation_samples:
+            return ("saturated", self.sat_t0, "")
+        if self.high_t0 is not None and t - self.high_t0 >= o.implausible_hold_s * imu_monitor.NS:
+            return ("implausible", self.high_t0, "")
+        return None
+
+
+_AXIS = st.one_of(st.floats(-3.0, 3.0), st.floats(-40.0, 40.0), st.sampled_from(
+    [0.0, -0.0, 34.9, 35.0, 3.5, 1e200, -1e200, float("inf"), float("nan")]))
+
+
+@settings(max_examples=80, deadline=None)
+@given(st.lists(st.tuples(st.tuples(_AXIS, _AXIS, _AXIS), st.integers(1, 30)), min_size=1,
+                max_size=12))
+def test_the_plain_float_checks_decide_as_the_numpy_ones(runs):
+    """Runs of repeated samples (stuck), values at and beyond the range (saturated, overflow,
+    inf, NaN) and above the plausible rate: the same decisions, onsets and recoveries."""
+    o = ImuMonitorOptions(stuck_samples=5, saturation_samples=3, implausible_hold_s=0.05,
+                          recovery_s=0.1)
+    args = (imu_monitor.GYRO, o, 35.0, 3.5, "rad/s", True)
+    new, ref = imu_monitor._Channel(*args), _NumpyChannel(*args)
+    t = 0
+    for value, n in runs:
+        v = np.array(value, float)
+        for _ in range(n):
+            t += 5_000_000
+            a, b = new.update(t, v.copy()), ref.update(t, v.copy())
+            assert (a is None) == (b is None), (t, value)
+            if a is not None:
+                assert (a.faulty, a.check, a.onset_t_ns) == (b.faulty, b.check, b.onset_t_ns)
+            assert new.faulty == ref.faulty
