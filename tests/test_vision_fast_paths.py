@@ -18,11 +18,13 @@ from vision import DetectorOptions, MarkerDetector
 from vision.chains import ChainOptions, _components, _main_branch, chain_segments, \
     chain_segments_many
 from vision.edges import EdgeKind, EdgeOptions, ScanRegion, column_scan, detect_edges
-from vision.quads import clamp_region, find_quads, side_pairs
-from vision.kernels import edge_points
+from vision.quads import (QuadOptions, _clamp_matrix, _clamping, _side_pairs_reference,
+                          clamp_region, find_quads, side_pairs)
+from vision.kernels import box_sums, edge_points
 from vision.pose import homography_from_points
 from vision.refine import (RefineOptions, _contrast, _corners, _edge_points, _fit_lines,
-                           _round_top_view, _Side, _side_table, _TopView, top_view)
+                           _rect_contrast, _rect_contrast_reference, _round_top_view, _Side,
+                           _side_table, _side_table_reference, _TopView, top_view)
 
 from test_vision_images import approach_pose, render_marker_image, small_camera
 
@@ -100,6 +102,111 @@ def test_threshold_is_exact_for_integer_and_float_responses():
     big = np.array([[0, 300, 900, 300, 0]], dtype=np.int16)  # above the 8-bit range
     assert scan_extrema(big, 899.0, True)[1].tolist() == [2]
     assert scan_extrema(big, 900.0, True)[1].tolist() == []
+
+
+def test_column_scan_of_a_textured_frame_equals_the_reference_scan():
+    """The compiled column scan (``vision.kernels.column_extrema``) on a close-range-like frame
+    (fine texture: ~10^4 points per kind, as the 40-60 m approach frames have) and in a region
+    of several parts: the transposed-image definition's points inside the region, in its
+    order."""
+    rng = np.random.default_rng(7)
+    h, w = 240, 320
+    g = cv2.GaussianBlur(rng.integers(0, 256, (h, w), dtype=np.uint8), (3, 3), 0.7)
+    options = EdgeOptions(threshold=40.0)
+    ref = _reference_edges(g, options)
+    block = 16
+    blocks = np.zeros((-(-h // block), -(-w // block)), bool)
+    blocks[1:6, 2:9] = blocks[8:13, 12:19] = blocks[0, 19] = True  # three parts
+    for region in (None, ScanRegion(block, blocks)):
+        got = column_scan(g, options, region)
+        for kind in (EdgeKind.TOP, EdgeKind.BOTTOM):
+            line, pos, sub, strength, shape = ref[kind]
+            col = 1 + options.row_step * line
+            keep = (np.ones(line.size, bool) if region is None
+                    else blocks[pos // block, col // block])
+            p = got[kind]
+            assert p.scan_shape == shape and keep.sum() > (5000 if region is None else 1000)
+            assert np.array_equal(p.line, line[keep]) and np.array_equal(p.pos, pos[keep])
+            assert np.array_equal(p.pos_sub_px, sub[keep])
+            assert np.array_equal(p.strength, strength[keep])
+
+
+@given(seed=st.integers(0, 10_000), n_pairs=st.integers(0, 40), n_hor=st.integers(0, 60))
+def test_compiled_clamp_test_equals_the_numpy_reference(seed, n_pairs, n_hor):
+    """Stage 3's clamp matrix (``vision.kernels.clamping``) is the numpy formulation's
+    (``quads._clamping``) on random side pairs and horizontal segments around them, parallel
+    and degenerate ones included."""
+    from vision.chains import Segments
+
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(0, 200, n_pairs)
+    y0 = rng.uniform(0, 100, n_pairs)
+    y1 = y0 + rng.uniform(0, 40, n_pairs)
+    wd = rng.uniform(2, 60, n_pairs)
+    slant = rng.normal(0, 3, (4, n_pairs))
+    l0, l1 = np.column_stack([x + slant[0], y0]), np.column_stack([x + slant[1], y1])
+    r0 = np.column_stack([x + wd + slant[2], y0 + rng.normal(0, 2, n_pairs)])
+    r1 = np.column_stack([x + wd + slant[3], y1 + rng.normal(0, 2, n_pairs)])
+    hx = rng.uniform(-10, 260, n_hor)
+    hy = rng.uniform(-10, 150, n_hor)
+    length = rng.uniform(0, 90, n_hor)
+    tilt = rng.normal(0, 0.1, n_hor)
+    p0 = np.column_stack([hx, hy])
+    p1 = np.column_stack([hx + length, hy + tilt * length])
+    if n_hor > 2:
+        p1[0] = p0[0]  # a point segment
+        if n_pairs:
+            p0[1], p1[1] = l0[0], l1[0]  # along a side line: parallel to it
+    hor = Segments(EdgeKind.TOP, p0, p1, np.ones(n_hor, int), np.ones(n_hor), np.zeros(n_hor))
+    for tol, overhang in ((3.0, 0.5), (0.0, 0.0), (8.0, 2.0)):
+        ref = _clamping(hor, l0, l1, r0, r1, tol, overhang)
+        got = _clamp_matrix(hor, l0, l1, r0, r1, tol, overhang)
+        assert got.shape == ref.shape == (n_pairs, n_hor)
+        assert np.array_equal(got, ref)
+
+
+@given(seed=st.integers(0, 10_000), n=st.integers(0, 300))
+def test_compiled_extremum_finish_equals_the_numpy_reference(seed, n):
+    """``vision.kernels.finish_extrema`` keeps the extrema of ``edges._finish`` (its numpy
+    reference) with the same sub-pixel positions and strengths, bit for bit, on random int16
+    responses (plateaus, flat and saturated ones included)."""
+    from vision.edges import _finish
+    from vision.kernels import finish_extrema
+
+    rng = np.random.default_rng(seed)
+    v = rng.integers(-400, 400, (3, n)).astype(np.int16)
+    v[:, : n // 4] = rng.integers(-3, 3, (3, n // 4))  # many ties
+    v[0, : n // 8] = v[1, : n // 8]  # left plateaus
+    line = rng.integers(0, 50, n).astype(np.int64)
+    pos = rng.integers(1, 500, n).astype(np.int64)
+    for positive in (True, False):
+        ref = _finish(v[0], v[1], v[2], line, pos, positive)
+        got = finish_extrema(line, pos, v[0].copy(), v[1].copy(), v[2].copy(), positive)
+        for g, r in zip(got, ref):
+            assert np.array_equal(g, r)
+
+
+@given(seed=st.integers(0, 10_000), n_left=st.integers(0, 50), n_right=st.integers(0, 50),
+       cap=st.sampled_from([3, 600]))
+def test_compiled_side_pairs_equal_the_numpy_reference(seed, n_left, n_right, cap):
+    """Stage 3's side pairs (``vision.kernels.nearest_pairs``) are ``_side_pairs_reference``'s,
+    in the same order (by left segment, nearest right first), also when only the ``cap``
+    longest segments take part."""
+    from vision.chains import Segments
+
+    rng = np.random.default_rng(seed)
+
+    def segs(n, kind):
+        x = rng.uniform(0, 300, n)
+        y0 = rng.uniform(0, 200, n)
+        p0 = np.column_stack([x, y0])
+        p1 = np.column_stack([x + rng.normal(0, 5, n), y0 + rng.uniform(2, 80, n)])
+        return Segments(kind, p0, p1, np.ones(n, int), np.ones(n), np.zeros(n))
+
+    left, right = segs(n_left, EdgeKind.LEFT), segs(n_right, EdgeKind.RIGHT)
+    o = QuadOptions(max_segments=cap)
+    got, ref = side_pairs(left, right, o), _side_pairs_reference(left, right, o)
+    assert np.array_equal(got[0], ref[0]) and np.array_equal(got[1], ref[1])
 
 
 def test_column_scan_rejects_a_region_of_the_wrong_size():
@@ -323,6 +430,84 @@ def test_contrast_equals_the_rectangle_means():
     assert np.all(_contrast(far, MARKER) == -np.inf)
 
 
+@pytest.mark.parametrize("all_valid", [True, False])
+def test_box_sums_equal_integral_image_differences(all_valid):
+    """The bar contrasts' box sums and valid counts (``vision.kernels.box_sums``) are those of
+    the ``cv2.integral`` images of the masked top view (the formulation they replace), for
+    boxes inside, across the border of the valid part and empty ones."""
+    rng = np.random.default_rng(5)
+    img = rng.uniform(0.0, 255.0, (120, 200)).astype(np.float32)
+    valid = np.ones(img.shape, bool) if all_valid else rng.random(img.shape) < 0.7
+    if not all_valid:
+        valid[:, :40] = False
+    S_img = cv2.integral(np.where(valid, img, 0.0).astype(np.float64))
+    S_n = cv2.integral(valid.astype(np.float64))
+    i0 = rng.integers(0, 121, 300)
+    j0 = rng.integers(0, 201, 300)
+    i1 = np.minimum(i0 + rng.integers(-3, 60, 300), 119)
+    j1 = np.minimum(j0 + rng.integers(-3, 90, 300), 199)
+    i1, j1 = np.maximum(i1, i0 - 1), np.maximum(j1, j0 - 1)  # empty boxes: end = start - 1
+    sums, counts = box_sums(img, valid, all_valid, i0, i1, j0, j1)
+
+    def rect(S):
+        return S[i1 + 1, j1 + 1] - S[i0, j1 + 1] - S[i1 + 1, j0] + S[i0, j0]
+
+    np.testing.assert_allclose(sums, rect(S_img), rtol=1e-12, atol=1e-6)
+    assert np.array_equal(counts, np.rint(rect(S_n)))
+    assert np.any(counts == 0) and np.any(counts > 1000)
+
+
+@given(seed=st.integers(0, 10_000))
+def test_compiled_side_table_equals_the_numpy_reference(seed):
+    """The stage-5 side table (``vision.kernels.side_table``) is ``_side_table_reference``'s
+    for top views of random placement, scale and size, where sides are cut off or their
+    windows do not fit (so some sides are dropped)."""
+    rng = np.random.default_rng(seed)
+    sx, sz = rng.uniform(0.5, 40.0), rng.uniform(0.2, 20.0)
+    x0, z0 = rng.uniform(-25.0, 5.0), rng.uniform(-10.0, 10.0)
+    img = np.zeros((int(rng.integers(2, 400)), int(rng.integers(2, 1200))), np.float32)
+    tv = _TopView(img, np.ones(img.shape, bool), x0, z0, sx, sz)
+    o = RefineOptions(corner_frac=rng.uniform(0.0, 0.4), search_frac=rng.uniform(0.05, 0.6))
+    px_x, px_z = sx / rng.uniform(0.5, 3.0), sz / rng.uniform(0.5, 3.0)
+    got = _side_table(MARKER, tv, px_x, px_z, o)
+    ref = _side_table_reference(MARKER, tv, px_x, px_z, o)
+    for g, r in zip(got, ref):
+        assert g.dtype == r.dtype and np.array_equal(g, r)
+
+
+@pytest.mark.parametrize("part_valid", [False, True])
+def test_compiled_bar_contrasts_equal_the_integral_image_reference(part_valid):
+    """The bar contrasts in one compiled call (``vision.kernels.bar_contrasts``) are those of
+    the numpy formulation on integral images (``_rect_contrast_reference``), for the marker's
+    bars and for readings shifted along ``x_R`` (an (S, B) grid), partly outside the top view
+    and (``part_valid``) partly outside the image."""
+    rng = np.random.default_rng(3)
+    sx, sz = 6.0, 1.5
+    x0, z0 = -16.0, -6.0
+    img = rng.uniform(40, 70, (int(28 * sz), int(34 * sx))).astype(np.float32)
+    valid = np.ones(img.shape, bool)
+    if part_valid:
+        valid[:, :30] = False
+        valid[:5] = False
+    for b in MARKER.bars:
+        j0, j1 = int(np.ceil((b.x_left_m - x0) * sx)), int(np.floor((b.x_right_m - x0) * sx))
+        i0, i1 = int(np.ceil((b.z_near_m - z0) * sz)), int(np.floor((b.z_far_m - z0) * sz))
+        img[i0:i1 + 1, j0:j1 + 1] += 90.0
+    tv = _TopView(img, valid, x0, z0, sx, sz)
+    d = np.array([-30.0, -4.5, 0.0, 4.5, 15.0])[:, None]
+    xl = np.array([b.x_left_m for b in MARKER.bars])[None, :] - d
+    xr = np.array([b.x_right_m for b in MARKER.bars])[None, :] - d
+    zn = np.broadcast_to(np.array([b.z_near_m for b in MARKER.bars]), xl.shape)
+    zf = np.broadcast_to(np.array([b.z_far_m for b in MARKER.bars]), xl.shape)
+    got = _rect_contrast(tv, xl, xr, zn, zf)
+    ref = _rect_contrast_reference(tv, xl, xr, zn, zf)
+    assert got.shape == ref.shape == xl.shape
+    assert np.array_equal(np.isinf(got), np.isinf(ref)) and np.isinf(ref).any()
+    fin = np.isfinite(ref)
+    assert (ref[fin] > 50).any() and (ref[fin] < 10).any()
+    np.testing.assert_allclose(got[fin], ref[fin], rtol=0, atol=1e-9)
+
+
 def test_top_view_is_exact_bilinear_resampling():
     """Identity homography: the top view is the image; shifted by 0.3 px it is the bilinear
     mix 0.7 / 0.3 of neighbours, without OpenCV's 1/32 px table quantisation (float source)."""
@@ -341,9 +526,10 @@ def test_top_view_is_exact_bilinear_resampling():
                                                              (400.0, -6.0, 0.3)])
 def test_compiled_edge_search_equals_the_numpy_reference(distance_m, lateral_m, jitter_px):
     """The compiled edge search of stage 5 (``vision.kernels.edge_points``, every side in one
-    pass) gives the points of the numpy formulation (``_edge_points``, sides grouped by window
-    size) on the top view of a rendered marker, with and without the weight floor and from a
-    homography off by up to ``jitter_px`` (the first round's start)."""
+    pass, smoothing the searched samples itself) gives the points of the numpy formulation
+    (``_edge_points`` on the top view smoothed whole by ``cv2.sepFilter2D``, sides grouped by
+    window size) on the top view of a rendered marker, with and without the weight floor and
+    from a homography off by up to ``jitter_px`` (the first round's start)."""
     cam = small_camera()
     R, p = approach_pose(distance_m, lateral_m=lateral_m)
     img, corners, _ = render_marker_image(cam, MARKER, R, p, seed=3)
@@ -353,11 +539,13 @@ def test_compiled_edge_search_equals_the_numpy_reference(distance_m, lateral_m, 
     o = RefineOptions()
     tv, along_z, along_x, px_x, px_z = _round_top_view(gray, cam, MARKER, H, o)
     tab = _side_table(MARKER, tv, px_x, px_z, o)
+    for got, ref in zip(tab, _side_table_reference(MARKER, tv, px_x, px_z, o)):
+        assert got.dtype == ref.dtype and np.array_equal(got, ref)  # the compiled side table
     index, across, lo, hi, start, n_pos, moment, sign = tab
     assert len(index) == 4 * MARKER.n_bars
     for floor in (0.0, 0.15):
         got_uv, got_side = edge_points(
-            along_z, along_x, tv.valid, H, tv.x0_m, tv.z0_m, tv.sx, tv.sz, *tab,
+            tv.image, tv.valid, H, tv.x0_m, tv.z0_m, tv.sx, tv.sz, *tab,
             np.where(across, tv.sx / px_x, tv.sz / px_z), np.where(across, 0.0, floor),
             float(o.min_strength))
         sides = [_Side(int(index[i]), np.arange(lo[i], hi[i] + 1), int(start[i]), int(n_pos[i]),
@@ -374,6 +562,38 @@ def test_compiled_edge_search_equals_the_numpy_reference(distance_m, lateral_m, 
         assert len(got_side) == len(ref_side) > 20 * MARKER.n_bars
         assert np.array_equal(got_side[a], ref_side[b])
         np.testing.assert_allclose(got_uv[a], ref_uv[b], rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("distance_m, lateral_m, k1", [(60.0, 0.0, 0.0), (150.0, 4.0, 0.0),
+                                                       (300.0, -3.0, 0.0), (120.0, 2.0, -0.3)])
+def test_compiled_side_lines_equal_the_numpy_reference(distance_m, lateral_m, k1):
+    """The side-line detector with its compiled sampling grid and fit (``sidelines._one_edge``)
+    gives the numpy formulation's lines (``_one_edge_reference``) on rendered runways (darker
+    than the grass), for every polarity: found lines to 1e-6 px and the same points, the
+    same rejections otherwise."""
+    from vision.sidelines import Polarity, SideLineOptions, _one_edge, _one_edge_reference
+
+    cam = small_camera(k1=k1, k2=0.1 if k1 else 0.0)
+    R, p = approach_pose(distance_m, lateral_m=lateral_m)
+    img, _, _ = render_marker_image(cam, MARKER, R, p, seed=4)
+    gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+    R_RtoC = R.T
+    H = cam.intrinsics.K @ np.column_stack([R_RtoC[:, 0], R_RtoC[:, 2], -R_RtoC @ p])
+    H = H / H[2, 2]
+    half = 0.5 * MARKER.runway_width_m
+    n_found = 0
+    for pol in Polarity:
+        o = SideLineOptions(polarity=pol)
+        for x_m, sign in ((-half, 1.0), (half, -1.0)):
+            got = _one_edge(gray, cam, H, x_m, sign, 0.0, MARKER.far_z_m + 45.0, o)
+            ref = _one_edge_reference(gray, cam, H, x_m, sign, 0.0, MARKER.far_z_m + 45.0, o)
+            assert got.found == ref.found and got.reason == ref.reason
+            if ref.found:
+                n_found += 1
+                assert got.n_points == ref.n_points
+                np.testing.assert_allclose(got.segment_px, ref.segment_px, rtol=0, atol=1e-6)
+                assert got.rms_px == pytest.approx(ref.rms_px, rel=1e-6, abs=1e-9)
+    assert n_found >= 4  # both edges, dark inside and any polarity
 
 
 # --- stage 4 --------------------------------------------------------------------------------------

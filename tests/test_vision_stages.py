@@ -13,7 +13,7 @@ from vision.edges import EdgeKind, EdgeOptions, EdgePoints, detect_edges, scan_e
 from vision.matching import MatchOptions, match_marker, pattern_ratios
 from vision.pose import homography_from_points, project_inR
 from vision.quads import Quads, find_quads, line_intersection
-from vision.refine import RefineOptions, refine_corners, shifted_contrasts
+from vision.refine import RefineOptions, reading_order, refine_corners, shifted_contrasts
 
 from test_vision_images import approach_pose, look_at, render_marker_image, small_camera
 
@@ -287,6 +287,28 @@ def test_shifted_contrasts_show_the_bars_under_each_reading():
     assert np.all(C[1][[1, 2, 4, 5]] > 60) and np.all(C[1][[0, 3]] < 10)
     assert np.all(C[2][3:] > 60) and np.all(C[2][:3] < 10)  # bars 0-2 read as 3-5
 
+
+
+def test_reading_order_puts_the_reading_showing_more_bars_first():
+    """Three bars of septfonds' symmetric pattern matched: read as bars 3-5 (wrong) or 0-2
+    (right, all six bars in the image). The right reading goes first whichever order the
+    readings come in; when both show as many bars (only bars 0-2 painted) the order is kept."""
+    cam = small_camera()
+    R, p = approach_pose(120.0, lateral_m=1.0)
+    right = np.array([0, 1, 2, -1, -1, -1])
+    wrong = np.array([-1, -1, -1, 0, 1, 2])
+    img, _, dist = render_marker_image(cam, MARKER, R, p, pixel_noise=1.0)
+    gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+    o = RefineOptions()
+    assert reading_order(gray, cam, MARKER, dist, [wrong, right], o, min_bar_px=0.0) == [1, 0]
+    assert reading_order(gray, cam, MARKER, dist, [right, wrong], o, min_bar_px=0.0) == [0, 1]
+    assert reading_order(gray, cam, MARKER, dist, [wrong], o, min_bar_px=0.0) == [0]
+    # the bars are ~14 px wide here: below the default min_bar_px the order is kept
+    assert reading_order(gray, cam, MARKER, dist, [wrong, right]) == [0, 1]
+    half, _, dist = render_marker_image(cam, MARKER, R, p, pixel_noise=1.0, bars=(0, 1, 2))
+    gray = cv2.cvtColor(half, cv2.COLOR_BGR2GRAY)
+    assert reading_order(gray, cam, MARKER, dist, [wrong, right], o, min_bar_px=0.0) == [0, 1]
+    assert reading_order(gray, cam, MARKER, dist, [right, wrong], o, min_bar_px=0.0) == [0, 1]
 
 @pytest.mark.parametrize("make", [
     lambda: ChainOptions(link_px=0), lambda: ChainOptions(min_points=1),

@@ -42,7 +42,8 @@ from vision.pose import (PoseError, PoseFit, consistent_pose_covariance, homogra
                          ippe_poses, key_features,
                          key_features_jacobian, pose_from_homography, refine_pose)
 from vision.quads import QuadOptions, Quads, clamp_region, find_quads, side_pairs
-from vision.refine import RefineOptions, Refined, refine_corners, shifted_contrasts
+from vision.refine import (RefineOptions, Refined, reading_order, refine_corners,
+                           shifted_contrasts)
 from vision.sidelines import Polarity, SideLineOptions, SideLines, detect_side_lines
 
 __all__ = ["DetectorOptions", "Detection", "MarkerDetector", "detection_to_vision_fix"]
@@ -227,6 +228,12 @@ class MarkerDetector:
                     break
                 m = Match(True, "", np.where(m.assignment >= 0, idx[np.maximum(m.assignment, 0)],
                                              -1), m.cost, len(quads))
+                # the reading under which the image shows the most bars is refined first
+                # (vision.refine.reading_order; a symmetric pattern's readings tie in the DP)
+                readings = self._shifted_assignments(m.assignment)
+                first = reading_order(gray, self.camera, self.marker, quads.corners_px,
+                                      readings, o.refine)[0]
+                m = replace(m, assignment=readings[first])
                 match = m
                 refined, ok = self._verified_refinement(gray, quads, m.assignment)
                 if ok.sum() >= B - B // 2:

@@ -26,6 +26,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from vision.kernels import column_extrema, finish_extrema
+
 __all__ = ["EdgeKind", "EdgeOptions", "EdgePoints", "sobel_scan", "scan_extrema", "row_scan",
            "column_scan", "detect_edges", "ScanRegion"]
 
@@ -143,6 +145,9 @@ def _scan_columns(h: int, w: int, step: int) -> np.ndarray:
     return m
 
 
+_NO_LABELS = np.zeros((1, 1), np.int32)  # column_extrema's block labels of a scan without region
+
+
 def _sobel(gray: np.ndarray, dx: int, dy: int) -> np.ndarray:
     return cv2.Sobel(gray, cv2.CV_16S, dx, dy, ksize=3)
 
@@ -230,7 +235,9 @@ def row_scan(gray: np.ndarray, options: EdgeOptions = EdgeOptions()
     nz = nz[(nz[:, 0] > 0) & (nz[:, 0] < w - 1)]
     pos, line = nz[:, 0], nz[:, 1]
     vals = resp[line, pos - 1], resp[line, pos], resp[line, pos + 1]
-    return {kind: EdgePoints(kind, resp.shape, *_finish(*vals, line, pos, positive), step)
+    line, pos = np.ascontiguousarray(line, np.int64), np.ascontiguousarray(pos, np.int64)
+    # _finish (the numpy reference) in one compiled pass per polarity
+    return {kind: EdgePoints(kind, resp.shape, *finish_extrema(line, pos, *vals, positive), step)
             for kind, positive in ((EdgeKind.LEFT, True), (EdgeKind.RIGHT, False))}
 
 
@@ -297,31 +304,34 @@ def column_scan(gray: np.ndarray, options: EdgeOptions = EdgeOptions(),
         if step > 1:
             mask = _scan_columns(h, w, step)[ey0:ey1, ex0:ex1]
         nz = _candidates(gy, thr, mask)
-        col, row = nz[:, 0] + ex0, nz[:, 1] + ey0
-        on = (col >= max(1, x0)) & (col < x1) & (col <= 1 + step * (n_cols - 1))
-        on &= (row >= max(1, y0)) & (row < min(y1, h - 1))
-        if step > 1:
-            on &= (col - 1) % step == 0
-        if label is not None:
-            on &= lab[row // region.block_px, col // region.block_px] == label
-        col, row = col[on], row[on]
-        rr, cc = row - ey0, col - ex0
+        # the candidates' bounds, block labels and extremum test and the transposed scan's
+        # order in one compiled pass (at close range the region is most of the frame, ~10^5
+        # candidates: the numpy masks, gathers and argsort cost 8-11 ms at 2048 x 1536)
+        col, row, v = column_extrema(
+            gy, nz, ex0, ey0, max(1, x0), x1, max(1, y0), min(y1, h - 1), 1,
+            1 + step * (n_cols - 1), step, lab if label is not None else _NO_LABELS,
+            -1 if label is None else int(label), region.block_px if region is not None else 1)
         cols.append(col)
         rows.append(row)
-        vals.append(np.stack([gy[rr - 1, cc], gy[rr, cc], gy[rr + 1, cc]]))
+        vals.append(v)
     if cols:
         col, row = np.concatenate(cols), np.concatenate(rows)
         v = np.concatenate(vals, axis=1)
     else:
         col = row = np.zeros(0, np.intp)
         v = np.zeros((3, 0), np.int16)
-    line = (col - 1) // step
+    line = np.ascontiguousarray((col - 1) // step, np.int64)
+    row = np.ascontiguousarray(row, np.int64)
     out: dict[EdgeKind, EdgePoints] = {}
     for kind, positive in ((EdgeKind.TOP, True), (EdgeKind.BOTTOM, False)):
-        ln, ps, sub, strength = _finish(v[0], v[1], v[2], line, row, positive)
-        order = np.argsort(ln * h + ps, kind="stable")  # the order of the transposed scan
-        out[kind] = EdgePoints(kind, (n_cols, h), ln[order], ps[order], sub[order],
-                               strength[order], step)
+        # _finish (the numpy reference) in one compiled pass
+        ln, ps, sub, strength = finish_extrema(line, row, np.ascontiguousarray(v[0]),
+                                               np.ascontiguousarray(v[1]),
+                                               np.ascontiguousarray(v[2]), positive)
+        if len(cols) > 1:  # one part's points are in the transposed scan's order already
+            order = np.argsort(ln * h + ps, kind="stable")
+            ln, ps, sub, strength = ln[order], ps[order], sub[order], strength[order]
+        out[kind] = EdgePoints(kind, (n_cols, h), ln, ps, sub, strength, step)
     return out
 
 

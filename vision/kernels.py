@@ -6,6 +6,16 @@ paying the interpreter's fixed cost (~5-20 us) on arrays of a few thousand eleme
 where stages 2-6 spent their time (docs/vision.md, "Speed"):
 
 * :func:`edge_points` -- stage 5 edge search (numpy reference :func:`vision.refine._edge_points`),
+  and its :func:`side_table` (numpy reference :func:`vision.refine._side_table_reference`),
+* :func:`box_sums`, :func:`bar_contrasts` -- stage 5 bar contrasts (numpy reference
+  :func:`vision.refine._rect_contrast_reference`, ``cv2.integral`` image differences),
+* :func:`column_extrema`, :func:`finish_extrema` -- stage 1's extremum tests, sub-pixel
+  positions and the column scan's order (references: :func:`vision.edges._finish` and the
+  transposed-image definition in ``tests/test_vision_fast_paths.py``),
+* :func:`clamping`, :func:`nearest_pairs` -- stage 3 clamp test and side pairs (numpy
+  references :func:`vision.quads._clamping`, :func:`vision.quads._side_pairs_reference`),
+* :func:`side_line_samples`, :func:`side_line_fit` -- the side-line detector around the
+  image sampling (numpy reference :func:`vision.sidelines._one_edge_reference`),
 * :func:`fit_lines`, :func:`line_corners` -- stage 5 side lines and their intersections,
 * :func:`homography_lsq` -- the homography of the corners (as ``cv2.findHomography(.., 0)``),
 * :func:`pnp_gauss_newton` -- stage 6 planar PnP iterations,
@@ -23,12 +33,14 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-__all__ = ["edge_points", "fit_lines", "line_corners", "pnp_gauss_newton", "match_dp", "warm_up",
+__all__ = ["edge_points", "box_sums", "bar_contrasts", "column_extrema", "finish_extrema",
+           "clamping", "nearest_pairs", "side_line_samples", "side_line_fit", "side_table",
+           "fit_lines", "line_corners", "pnp_gauss_newton", "match_dp", "warm_up",
            "sorted_components", "homography_lsq"]
 
 
 @numba.njit(cache=True, nogil=True)
-def edge_points(img_c: np.ndarray, img_r: np.ndarray, valid: np.ndarray, H: np.ndarray,
+def edge_points(image: np.ndarray, valid: np.ndarray, H: np.ndarray,
                 x0_m: float, z0_m: float, sx: float, sz: float,
                 side_index: np.ndarray, across: np.ndarray, line_lo: np.ndarray,
                 line_hi: np.ndarray, start: np.ndarray, n_pos: np.ndarray, moment: np.ndarray,
@@ -37,9 +49,13 @@ def edge_points(img_c: np.ndarray, img_r: np.ndarray, valid: np.ndarray, H: np.n
     """Edge points of every side, one per top-view line crossing it (see
     :func:`vision.refine._edge_points`, the numpy reference of the same computation).
 
-    Side ``s`` is searched on the top-view lines ``line_lo[s] .. line_hi[s]`` (rows of
-    ``img_c`` when ``across[s]``, i.e. a side running along ``z_R``; else columns of
-    ``img_r``), positions ``start[s] .. start[s] + n_pos[s] - 1`` along the line. Per line:
+    Side ``s`` is searched on the top-view lines ``line_lo[s] .. line_hi[s]`` (rows of the
+    top view ``image`` when ``across[s]``, i.e. a side running along ``z_R``; else its
+    columns), positions ``start[s] .. start[s] + n_pos[s] - 1`` along the line, on the top
+    view smoothed 1-2-1 across the line (along ``z_R`` for rows, ``x_R`` for columns; the
+    border replicated), computed here for the samples searched only: bit for bit what
+    ``cv2.sepFilter2D`` of the whole top view gives in float32 (``(a u + a d) + b c``, the
+    order OpenCV sums in), without smoothing the rest of it. Per line:
     forward differences ``d`` (times ``sign[s]``), their largest value away from the window
     ends by ``moment[s]``, rejected below ``min_strength`` grey levels per image px
     (``d * top_px[s]``) or where a sample is not ``valid``; two mean-shift steps of the
@@ -56,6 +72,8 @@ def edge_points(img_c: np.ndarray, img_r: np.ndarray, valid: np.ndarray, H: np.n
     uv = np.empty((total, 2))
     out_side = np.empty(total, np.int64)
     n_out = 0
+    n_rows, n_cols = image.shape
+    k1, k2 = np.float32(0.25), np.float32(0.5)
     for s in range(n_sides):
         npos = n_pos[s]
         D = npos - 1
@@ -63,7 +81,6 @@ def edge_points(img_c: np.ndarray, img_r: np.ndarray, valid: np.ndarray, H: np.n
         sg = np.float32(sign[s])
         p0 = start[s]
         acr = across[s]
-        img = img_c if acr else img_r
         d = np.empty(D, np.float32)
         for line in range(line_lo[s], line_hi[s] + 1):
             ok = True
@@ -74,8 +91,13 @@ def edge_points(img_c: np.ndarray, img_r: np.ndarray, valid: np.ndarray, H: np.n
                         break
                 if not ok:
                     continue
+                up, dn = max(line - 1, 0), min(line + 1, n_rows - 1)
+                prev = (k1 * image[up, p0] + k1 * image[dn, p0]) + k2 * image[line, p0]
                 for j in range(D):
-                    d[j] = sg * (img[line, p0 + j + 1] - img[line, p0 + j])
+                    col = p0 + j + 1
+                    cur = (k1 * image[up, col] + k1 * image[dn, col]) + k2 * image[line, col]
+                    d[j] = sg * (cur - prev)
+                    prev = cur
             else:
                 for j in range(npos):
                     if not valid[p0 + j, line]:
@@ -83,8 +105,13 @@ def edge_points(img_c: np.ndarray, img_r: np.ndarray, valid: np.ndarray, H: np.n
                         break
                 if not ok:
                     continue
+                lf, rt = max(line - 1, 0), min(line + 1, n_cols - 1)
+                prev = (k1 * image[p0, lf] + k1 * image[p0, rt]) + k2 * image[p0, line]
                 for j in range(D):
-                    d[j] = sg * (img[p0 + j + 1, line] - img[p0 + j, line])
+                    row = p0 + j + 1
+                    cur = (k1 * image[row, lf] + k1 * image[row, rt]) + k2 * image[row, line]
+                    d[j] = sg * (cur - prev)
+                    prev = cur
             # strongest step away from the ends (first maximum, as numpy's argmax)
             k = m
             best = d[m]
@@ -137,6 +164,367 @@ def edge_points(img_c: np.ndarray, img_r: np.ndarray, valid: np.ndarray, H: np.n
                 out_side[n_out] = side_index[s]
                 n_out += 1
     return uv[:n_out], out_side[:n_out]
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def column_extrema(gy: np.ndarray, cand: np.ndarray, ex0: int, ey0: int, x_lo: int, x_hi: int,
+                   y_lo: int, y_hi: int, col_first: int, col_last: int, step: int,
+                   lab: np.ndarray, label: int, block: int):
+    """Stage 1 column scan of one part of the image: ``(col, row, values (3, n))`` of the
+    local extrema of either polarity among the candidates, by column then row (the transposed
+    scan's order within the part).
+
+    ``gy`` is the y-derivative of the part's grown box, whose pixel ``(0, 0)`` is the image's
+    ``(ey0, ex0)``; ``cand`` (m, 2) the box's ``(x, y)`` above the threshold in row-major
+    order (``cv2.findNonZero``: thresholding is faster in OpenCV's vector code than in any
+    loop). Kept: image columns ``col_first, col_first + step, ... <= col_last`` within
+    ``x_lo .. x_hi - 1``, rows ``y_lo .. y_hi - 1``, block ``lab[row // block, col // block]
+    == label`` (when ``label >= 0``), and a local maximum of a positive response (``>=`` the
+    one above, ``>`` the one below) or a minimum of a negative one. ``values`` are the
+    responses above, at and below. This is the numpy path's mask, gather and ``argsort``
+    (by column) in one pass and a counting sort: at close range the region is most of the
+    frame and the candidates ~10^5."""
+    m = cand.shape[0]
+    n_c = max((col_last - col_first) // step + 1, 0)
+    tmp_k = np.empty(m, np.int64)
+    tmp_r = np.empty(m, np.int64)
+    per_col = np.zeros(n_c + 1, np.int64)
+    n = 0
+    for i in range(m):
+        c = cand[i, 0] + ex0
+        r = cand[i, 1] + ey0
+        if c < x_lo or c >= x_hi or c > col_last or c < col_first or r < y_lo or r >= y_hi:
+            continue
+        if (c - col_first) % step != 0:
+            continue
+        if label >= 0 and lab[r // block, c // block] != label:
+            continue
+        rr, cc = r - ey0, c - ex0
+        vc = np.int64(gy[rr, cc])
+        vl = np.int64(gy[rr - 1, cc])
+        vr = np.int64(gy[rr + 1, cc])
+        if (vc > 0 and vc >= vl and vc > vr) or (vc < 0 and vc <= vl and vc < vr):
+            k = (c - col_first) // step
+            tmp_k[n] = k
+            tmp_r[n] = r
+            per_col[k + 1] += 1
+            n += 1
+    for k in range(n_c):
+        per_col[k + 1] += per_col[k]
+    cols = np.empty(n, np.int64)
+    rows = np.empty(n, np.int64)
+    vals = np.empty((3, n), np.int16)
+    for i in range(n):  # stable: rows stay in order within a column
+        k = tmp_k[i]
+        j = per_col[k]
+        per_col[k] += 1
+        c = col_first + k * step
+        r = tmp_r[i]
+        cols[j] = c
+        rows[j] = r
+        vals[0, j] = gy[r - ey0 - 1, c - ex0]
+        vals[1, j] = gy[r - ey0, c - ex0]
+        vals[2, j] = gy[r - ey0 + 1, c - ex0]
+    return cols, rows, vals
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def finish_extrema(line: np.ndarray, pos: np.ndarray, vl: np.ndarray, vc: np.ndarray,
+                   vr: np.ndarray, positive: bool):
+    """Stage 1's extrema of one polarity among scan candidates: ``(line, pos, pos_sub_px,
+    strength)`` of the candidates that are local maxima (``positive``; else minima) of the
+    responses ``vl, vc, vr`` left of / at / right of them (``vc >= vl`` and ``vc > vr``), in
+    their order; the sub-pixel position from the parabola through the three (sign-flipped for
+    minima) responses, its offset clipped to +-0.5, and the (flipped) response as strength:
+    :func:`vision.edges._finish`, its numpy reference, in one pass."""
+    n = line.shape[0]
+    sg = 1.0 if positive else -1.0
+    out_l = np.empty(n, np.int64)
+    out_p = np.empty(n, np.int64)
+    out_s = np.empty(n)
+    out_v = np.empty(n)
+    k = 0
+    for i in range(n):
+        a, b, c = np.int64(vl[i]), np.int64(vc[i]), np.int64(vr[i])
+        if positive:
+            keep = b > 0 and b >= a and b > c
+        else:
+            keep = b < 0 and b <= a and b < c
+        if not keep:
+            continue
+        fl, fc, fr = sg * float(a), sg * float(b), sg * float(c)
+        den = fl - 2.0 * fc + fr
+        off = 0.5 * (fl - fr) / den if den < 0.0 else 0.0
+        off = min(max(off, -0.5), 0.5)
+        out_l[k] = line[i]
+        out_p[k] = pos[i]
+        out_s[k] = pos[i] + off
+        out_v[k] = fc
+        k += 1
+    return out_l[:k].copy(), out_p[:k].copy(), out_s[:k].copy(), out_v[:k].copy()
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def nearest_pairs(lp0: np.ndarray, lp1: np.ndarray, rp0: np.ndarray, rp1: np.ndarray, k: int,
+                  min_width_px: float, max_width_px: float, min_overlap: float):
+    """Stage 3 side pairs (numpy reference :func:`vision.quads._side_pairs_reference`):
+    ``(li, ri)`` indices of each left segment ``lp0 lp1`` (top end first) with its up to ``k``
+    nearest right segments ``rp0 rp1`` to its right, nearest first: the x of the right
+    segment's line at the left segment's mid height ``min_width_px .. max_width_px`` right of
+    the left segment's midpoint, and the two overlapping vertically by at least
+    ``min_overlap`` of the shorter one (ties in distance by index)."""
+    nl, nr = lp0.shape[0], rp0.shape[0]
+    out_l = np.empty(nl * k, np.int64)
+    out_r = np.empty(nl * k, np.int64)
+    dxs = np.empty(nr)
+    taken = np.zeros(nr, np.bool_)
+    n = 0
+    for a in range(nl):
+        lmx = 0.5 * (lp0[a, 0] + lp1[a, 0])
+        lmy = 0.5 * (lp0[a, 1] + lp1[a, 1])
+        lt, lb = lp0[a, 1], lp1[a, 1]
+        for b in range(nr):
+            rt, rb = rp0[b, 1], rp1[b, 1]
+            xr = rp0[b, 0] + (lmy - rt) * (rp1[b, 0] - rp0[b, 0]) / (rb - rt)
+            dx = xr - lmx
+            overlap = min(lb, rb) - max(lt, rt)
+            shorter = min(lb - lt, rb - rt)
+            if dx >= min_width_px and dx <= max_width_px and overlap >= min_overlap * shorter:
+                dxs[b] = dx
+            else:
+                dxs[b] = np.inf
+            taken[b] = False
+        for _ in range(k):
+            best = -1
+            for b in range(nr):
+                if not taken[b] and dxs[b] < np.inf and (best < 0 or dxs[b] < dxs[best]):
+                    best = b
+            if best < 0:
+                break
+            taken[best] = True
+            out_l[n] = a
+            out_r[n] = best
+            n += 1
+    return out_l[:n].copy(), out_r[:n].copy()
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _meet(a0x, a0y, a1x, a1y, b0x, b0y, b1x, b1y):
+    """Intersection of the lines ``a0 a1`` and ``b0 b1`` (NaN when parallel), the formula of
+    :func:`vision.quads.line_intersection`."""
+    dax, day = a1x - a0x, a1y - a0y
+    dbx, dby = b1x - b0x, b1y - b0y
+    den = dax * dby - day * dbx
+    if abs(den) < 1e-12:
+        return np.nan, np.nan
+    wx, wy = b0x - a0x, b0y - a0y
+    s = (wx * dby - wy * dbx) / den
+    return a0x + s * dax, a0y + s * day
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def clamping(h0: np.ndarray, h1: np.ndarray, l0: np.ndarray, l1: np.ndarray, r0: np.ndarray,
+             r1: np.ndarray, tol: float, overhang: float) -> np.ndarray:
+    """(P, H) whether horizontal segment ``h0[k] h1[k]`` clamps the side pair ``p`` (left
+    segment ``l0 l1``, right ``r0 r1``): the stage-3 test of :func:`vision.quads._clamping`
+    (its numpy reference), per pair and segment in one loop: the bounding boxes overlap
+    (``tol`` around the segment, and vertically around the pair); the segment's line meets
+    both side lines within the side segments' height range and within its own x range (each
+    ``+-tol``); and the segment is at most ``1 + overhang`` times the clamp's width there
+    (plus ``2 tol``) long."""
+    P, Hn = l0.shape[0], h0.shape[0]
+    ok = np.zeros((P, Hn), np.bool_)
+    for p in range(P):
+        px_lo = min(min(l0[p, 0], l1[p, 0]), min(r0[p, 0], r1[p, 0]))
+        px_hi = max(max(l0[p, 0], l1[p, 0]), max(r0[p, 0], r1[p, 0]))
+        py_lo = min(min(l0[p, 1], l1[p, 1]), min(r0[p, 1], r1[p, 1])) - tol
+        py_hi = max(max(l0[p, 1], l1[p, 1]), max(r0[p, 1], r1[p, 1])) + tol
+        ly_lo, ly_hi = min(l0[p, 1], l1[p, 1]) - tol, max(l0[p, 1], l1[p, 1]) + tol
+        ry_lo, ry_hi = min(r0[p, 1], r1[p, 1]) - tol, max(r0[p, 1], r1[p, 1]) + tol
+        for k in range(Hn):
+            hx_lo = min(h0[k, 0], h1[k, 0]) - tol
+            hx_hi = max(h0[k, 0], h1[k, 0]) + tol
+            hy_lo = min(h0[k, 1], h1[k, 1]) - tol
+            hy_hi = max(h0[k, 1], h1[k, 1]) + tol
+            if not (hx_lo <= px_hi and hx_hi >= px_lo and hy_lo <= py_hi and hy_hi >= py_lo):
+                continue
+            xl, yl = _meet(l0[p, 0], l0[p, 1], l1[p, 0], l1[p, 1],
+                           h0[k, 0], h0[k, 1], h1[k, 0], h1[k, 1])
+            if not (yl >= ly_lo and yl <= ly_hi and xl >= hx_lo and xl <= hx_hi):
+                continue
+            xr, yr = _meet(r0[p, 0], r0[p, 1], r1[p, 0], r1[p, 1],
+                           h0[k, 0], h0[k, 1], h1[k, 0], h1[k, 1])
+            if not (yr >= ry_lo and yr <= ry_hi and xr >= hx_lo and xr <= hx_hi):
+                continue
+            ex, ey = xr - xl, yr - yl
+            width = np.sqrt(ex * ex + ey * ey)
+            gx, gy = h1[k, 0] - h0[k, 0], h1[k, 1] - h0[k, 1]
+            if np.sqrt(gx * gx + gy * gy) <= (1.0 + overhang) * width + 2.0 * tol:
+                ok[p, k] = True
+    return ok
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def side_line_samples(H: np.ndarray, x_m: float, zs: np.ndarray, s: np.ndarray):
+    """Side-line sampling grid (numpy reference: :func:`vision.sidelines._one_edge_reference`):
+    ``(P (n, 2), d (n, 2), ok (n,), pts (n, S, 2))``: the images through ``H`` of
+    ``(x_m, zs[i])`` on the predicted edge, the unit image direction of ``+X_R`` there (from
+    the image of ``x_m + 0.1``), whether both are finite and the direction nonzero, and the
+    sample points ``P + s[j] d`` across the edge (``d`` of a not-``ok`` place is left
+    unnormalised)."""
+    n = zs.shape[0]
+    S = s.shape[0]
+    P = np.empty((n, 2))
+    d = np.empty((n, 2))
+    ok = np.zeros(n, np.bool_)
+    pts = np.empty((n, S, 2))
+    for i in range(n):
+        z = zs[i]
+        q0 = x_m * H[0, 0] + z * H[0, 1] + H[0, 2]
+        q1 = x_m * H[1, 0] + z * H[1, 1] + H[1, 2]
+        q2 = x_m * H[2, 0] + z * H[2, 1] + H[2, 2]
+        xp = x_m + 0.1
+        r0 = xp * H[0, 0] + z * H[0, 1] + H[0, 2]
+        r1 = xp * H[1, 0] + z * H[1, 1] + H[1, 2]
+        r2 = xp * H[2, 0] + z * H[2, 1] + H[2, 2]
+        pu, pv = q0 / q2 if q2 != 0.0 else np.nan, q1 / q2 if q2 != 0.0 else np.nan
+        xu, xv = r0 / r2 if r2 != 0.0 else np.nan, r1 / r2 if r2 != 0.0 else np.nan
+        du, dv = xu - pu, xv - pv
+        nrm = np.sqrt(du * du + dv * dv)
+        P[i, 0], P[i, 1] = pu, pv
+        good = np.isfinite(pu) and np.isfinite(pv) and nrm > 1e-9
+        if good:
+            du, dv = du / nrm, dv / nrm
+        d[i, 0], d[i, 1] = du, dv
+        ok[i] = good
+        for j in range(S):
+            pts[i, j, 0] = pu + s[j] * du
+            pts[i, j, 1] = pv + s[j] * dv
+    return P, d, ok, pts
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def side_line_fit(prof: np.ndarray, s: np.ndarray, P: np.ndarray, d: np.ndarray, mode: int,
+                  step: float, m: int, min_strength: float, min_points: int):
+    """One runway edge from its sampled profiles (numpy reference:
+    :func:`vision.sidelines._one_edge_reference`): ``(n_good, c (2,), u (2,), sigma, n_kept)``.
+
+    ``prof`` (n, S): the image along each place's direction ``d`` at offsets ``s`` (S,), px
+    from ``P``; its derivative along ``s`` (central differences, one-sided at the ends, as
+    ``np.gradient`` with spacing ``step``) times ``mode`` (+1 / -1; 0: its magnitude); per
+    place the first maximum away from the ends by ``m`` samples, rejected below
+    ``min_strength``, the edge offset the centroid of the positive derivatives within ``+-m``
+    of it; ``n_good`` such points. When at least ``min_points``: the total-least-squares line
+    through them (centroid ``c``, unit direction ``u``, rms normal residual ``sigma``) with up
+    to two 3-sigma (at least 0.3 px) rejection rounds, ``n_kept`` points left."""
+    n, S = prof.shape
+    g = np.empty(S, np.float32)
+    one, two = np.float32(step), np.float32(2.0 * step)
+    q = np.empty((n, 2))
+    nq = 0
+    for i in range(n):
+        g[0] = (prof[i, 1] - prof[i, 0]) / one
+        for j in range(1, S - 1):
+            g[j] = (prof[i, j + 1] - prof[i, j - 1]) / two
+        g[S - 1] = (prof[i, S - 1] - prof[i, S - 2]) / one
+        for j in range(S):
+            if mode == 0:
+                g[j] = abs(g[j])
+            elif mode < 0:
+                g[j] = -g[j]
+        k = m
+        best = g[m]
+        for j in range(m + 1, S - m):
+            if g[j] > best:
+                best = g[j]
+                k = j
+        if not (best >= min_strength and k > m and k < S - m - 1):
+            continue
+        sw = 0.0
+        sws = 0.0
+        for o in range(-m, m + 1):
+            w = float(max(g[k + o], np.float32(0.0)))
+            sw += w
+            sws += w * s[k + o]
+        off = sws / sw if sw > 0.0 else np.nan
+        if not np.isfinite(off):
+            continue
+        q[nq, 0] = P[i, 0] + off * d[i, 0]
+        q[nq, 1] = P[i, 1] + off * d[i, 1]
+        nq += 1
+    c = np.full(2, np.nan)
+    u = np.full(2, np.nan)
+    if nq < min_points:
+        return nq, c, u, np.nan, 0
+    q = q[:nq].copy()
+    sigma = np.nan
+    for _ in range(3):
+        nk = q.shape[0]
+        cx = 0.0
+        cy = 0.0
+        for i in range(nk):
+            cx += q[i, 0]
+            cy += q[i, 1]
+        cx /= nk
+        cy /= nk
+        sxx = 0.0
+        syy = 0.0
+        sxy = 0.0
+        for i in range(nk):
+            ex, ey = q[i, 0] - cx, q[i, 1] - cy
+            sxx += ex * ex
+            syy += ey * ey
+            sxy += ex * ey
+        # principal axis of the 2 x 2 scatter matrix (closed form)
+        ang = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)
+        ux, uy = np.cos(ang), np.sin(ang)
+        res = np.empty(nk)
+        ss = 0.0
+        for i in range(nk):
+            res[i] = (q[i, 0] - cx) * -uy + (q[i, 1] - cy) * ux
+            ss += res[i] * res[i]
+        sigma = np.sqrt(ss / nk)
+        lim = max(3.0 * sigma, 0.3)
+        n_keep = 0
+        for i in range(nk):
+            if abs(res[i]) <= lim:
+                n_keep += 1
+        c[0], c[1], u[0], u[1] = cx, cy, ux, uy
+        if n_keep == nk or n_keep < min_points:
+            break
+        kept = np.empty((n_keep, 2))
+        j = 0
+        for i in range(nk):
+            if abs(res[i]) <= lim:
+                kept[j, 0], kept[j, 1] = q[i, 0], q[i, 1]
+                j += 1
+        q = kept
+    return nq, c, u, sigma, q.shape[0]
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def box_sums(image: np.ndarray, valid: np.ndarray, all_valid: bool, i0: np.ndarray,
+             i1: np.ndarray, j0: np.ndarray, j1: np.ndarray):
+    """``(sums (n,), counts (n,))`` of the ``valid`` pixels of ``image`` in the boxes rows
+    ``i0[k] .. i1[k]``, columns ``j0[k] .. j1[k]`` (inclusive, inside the image; empty when
+    ``i1 < i0`` or ``j1 < j0``); ``all_valid`` skips the mask. Float64 sums, row by row: what
+    the differences of ``cv2.integral`` images give (the stage-5 bar contrasts,
+    :func:`vision.refine._rect_contrast`) without integrating the whole top view, whose boxes
+    cover a fraction of it."""
+    n = i0.shape[0]
+    sums = np.zeros(n)
+    counts = np.zeros(n)
+    for k in range(n):
+        acc = 0.0
+        cnt = 0
+        for i in range(i0[k], i1[k] + 1):
+            for j in range(j0[k], j1[k] + 1):
+                if all_valid or valid[i, j]:
+                    acc += image[i, j]
+                    cnt += 1
+        sums[k] = acc
+        counts[k] = cnt
+    return sums, counts
 
 
 @numba.njit(cache=True, nogil=True)
@@ -515,6 +903,113 @@ def homography_lsq(src: np.ndarray, dst: np.ndarray, max_iterations: int):
     return H, True
 
 
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def bar_contrasts(image: np.ndarray, valid: np.ndarray, all_valid: bool, x0_m: float,
+                  z0_m: float, sx: float, sz: float, xl: np.ndarray, xr: np.ndarray,
+                  zn: np.ndarray, zf: np.ndarray) -> np.ndarray:
+    """(n,) stage-5 contrast of the rectangles ``[xl, xr] x [zn, zf]`` (m in R) on a top view
+    (pixel ``(i, j)`` at ``(x0_m + j / sx, z0_m + i / sz)``): the mean of the valid pixels in
+    the rectangle's middle minus the largest mean of the strips just outside its four sides,
+    ``-inf`` where the middle or every strip holds no valid pixel. The boxes, sums
+    (:func:`box_sums`) and means of :func:`vision.refine._rect_contrast_reference` (its numpy
+    formulation, with integral images), same formulas, in one call."""
+    hh, ww = image.shape
+    n = xl.shape[0]
+    i0 = np.empty(5 * n, np.int64)
+    i1 = np.empty(5 * n, np.int64)
+    j0 = np.empty(5 * n, np.int64)
+    j1 = np.empty(5 * n, np.int64)
+    empty = np.zeros(5 * n, np.bool_)
+    for b in range(n):
+        W, L = xr[b] - xl[b], zf[b] - zn[b]
+        # inside, left, right, near and far strips
+        bx0 = (xl[b] + 0.25 * W, xl[b] - 0.35 * W, xr[b] + 0.1 * W, xl[b] + 0.2 * W,
+               xl[b] + 0.2 * W)
+        bx1 = (xr[b] - 0.25 * W, xl[b] - 0.1 * W, xr[b] + 0.35 * W, xr[b] - 0.2 * W,
+               xr[b] - 0.2 * W)
+        bz0 = (zn[b] + 0.25 * L, zn[b] + 0.2 * L, zn[b] + 0.2 * L, zn[b] - 0.2 * L,
+               zf[b] + 0.05 * L)
+        bz1 = (zf[b] - 0.25 * L, zf[b] - 0.2 * L, zf[b] - 0.2 * L, zn[b] - 0.05 * L,
+               zf[b] + 0.2 * L)
+        for r in range(5):
+            k = 5 * b + r
+            a0 = int(min(max(np.ceil((bx0[r] - x0_m) * sx), 0.0), float(ww)))
+            a1 = int(min(max(np.floor((bx1[r] - x0_m) * sx), -1.0), float(ww - 1)))
+            c0 = int(min(max(np.ceil((bz0[r] - z0_m) * sz), 0.0), float(hh)))
+            c1 = int(min(max(np.floor((bz1[r] - z0_m) * sz), -1.0), float(hh - 1)))
+            empty[k] = a1 < a0 or c1 < c0
+            j0[k], j1[k] = a0, max(a1, a0 - 1)
+            i0[k], i1[k] = c0, max(c1, c0 - 1)
+    sums, counts = box_sums(image, valid, all_valid, i0, i1, j0, j1)
+    out = np.empty(n)
+    for b in range(n):
+        mean = np.empty(5)
+        cnt = np.empty(5)
+        for r in range(5):
+            k = 5 * b + r
+            cnt[r] = 0.0 if empty[k] else counts[k]
+            mean[r] = sums[k] / max(cnt[r], 1.0)
+        outside = -np.inf
+        for r in range(1, 5):
+            if cnt[r] > 0:
+                outside = max(outside, mean[r])
+        if cnt[0] > 0 and np.isfinite(outside):
+            out[b] = mean[0] - outside
+        else:
+            out[b] = -np.inf
+    return out
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def side_table(xl: np.ndarray, xr: np.ndarray, zn: np.ndarray, zf: np.ndarray, x0_m: float,
+               z0_m: float, sx: float, sz: float, n_rows: int, n_cols: int, px_x: float,
+               px_z: float, corner_frac: float, search_frac: float, search_frac_z: float,
+               moment_px: float):
+    """The stage-5 side table of :func:`vision.refine._side_table_reference` (its numpy
+    formulation, same formulas) in one call: ``(side_index, across, line_lo, line_hi, start,
+    n_pos, moment, sign)`` of the sides (bar * 4 + 0 left, 1 right, 2 near, 3 far) whose lines
+    and window fit in the top view."""
+    B = xl.shape[0]
+    index = np.empty(4 * B, np.int64)
+    across = np.empty(4 * B, np.bool_)
+    lo_out = np.empty(4 * B, np.int64)
+    hi_out = np.empty(4 * B, np.int64)
+    start = np.empty(4 * B, np.int64)
+    n_pos = np.empty(4 * B, np.int64)
+    moment = np.empty(4 * B, np.int64)
+    sign = np.empty(4 * B)
+    n = 0
+    for b in range(B):
+        L, W = zf[b] - zn[b], xr[b] - xl[b]
+        r_lo = max(np.ceil((zn[b] + corner_frac * L - z0_m) * sz), 0.0)
+        r_hi = min(np.floor((zf[b] - corner_frac * L - z0_m) * sz), float(n_rows - 1))
+        c_lo = max(np.ceil((xl[b] + corner_frac * W - x0_m) * sx), 0.0)
+        c_hi = min(np.floor((xr[b] - corner_frac * W - x0_m) * sx), float(n_cols - 1))
+        hx = max(2.0, np.rint(search_frac * W * sx))
+        hz = max(2.0, np.rint(search_frac_z * L * sz))
+        mx = max(1.0, min(np.rint(moment_px * sx / px_x), np.floor(W * sx / 3)))
+        mz = max(1.0, min(np.rint(moment_px * sz / px_z), np.floor(L * sz / 3)))
+        for k in range(4):
+            acr = k < 2
+            pos = (xl[b], xr[b], zn[b], zf[b])[k]
+            origin, scale = (x0_m, sx) if acr else (z0_m, sz)
+            half, m = (hx, mx) if acr else (hz, mz)
+            lo, hi = (r_lo, r_hi) if acr else (c_lo, c_hi)
+            n_len = float(n_cols if acr else n_rows)
+            centre = np.rint((pos - origin) * scale)
+            p0 = max(0.0, centre - half - m - 1)
+            p1 = min(n_len, centre + half + m + 2)
+            if hi >= lo and p1 - p0 >= 2 * m + 4:
+                index[n] = 4 * b + k
+                across[n] = acr
+                lo_out[n], hi_out[n] = int(lo), int(hi)
+                start[n], n_pos[n], moment[n] = int(p0), int(p1 - p0), int(m)
+                sign[n] = 1.0 if k % 2 == 0 else -1.0
+                n += 1
+    return (index[:n].copy(), across[:n].copy(), lo_out[:n].copy(), hi_out[:n].copy(),
+            start[:n].copy(), n_pos[:n].copy(), moment[:n].copy(), sign[:n].copy())
+
+
 _warm = False
 
 
@@ -529,9 +1024,23 @@ def warm_up() -> None:
     f32 = np.zeros((8, 8), np.float32)
     i1 = np.zeros(1, np.int64)
     f1 = np.zeros(1)
-    edge_points(f32, f32, np.ones((8, 8), np.bool_), np.eye(3), 0.0, 0.0, 1.0, 1.0, i1,
+    edge_points(f32, np.ones((8, 8), np.bool_), np.eye(3), 0.0, 0.0, 1.0, 1.0, i1,
                 np.ones(1, np.bool_), i1, i1, i1, np.full(1, 6, np.int64), np.ones(1, np.int64),
                 np.ones(1), np.ones(1), f1, 5.0)
+    box_sums(f32, np.ones((8, 8), np.bool_), True, i1, i1, i1, i1)
+    side_table(f1, f1 + 1.0, f1, f1 + 1.0, 0.0, 0.0, 1.0, 1.0, 8, 8, 1.0, 1.0, 0.15, 0.35, 0.2,
+               1.5)
+    bar_contrasts(f32, np.ones((8, 8), np.bool_), True, 0.0, 0.0, 1.0, 1.0, f1, f1 + 1.0, f1,
+                  f1 + 1.0)
+    i16 = np.zeros(1, np.int16)
+    finish_extrema(i1, i1, i16, i16, i16, True)
+    seg = np.zeros((1, 2))
+    clamping(seg, seg, seg, seg, seg, seg, 3.0, 0.5)
+    nearest_pairs(seg, seg + 1.0, seg, seg + 1.0, 3, 2.0, 400.0, 0.3)
+    sP, sd, _, _ = side_line_samples(np.eye(3), 0.0, np.linspace(0.0, 1.0, 4), np.arange(9.0))
+    side_line_fit(np.zeros((4, 9), np.float32), np.arange(9.0), sP, sd, 1, 0.5, 3, 8.0, 2)
+    column_extrema(np.zeros((8, 8), np.int16), np.ones((1, 2), np.intp), 0, 0, 1, 7, 1, 7, 1,
+                   6, 2, np.zeros((1, 1), np.int32), -1, 16)
     pts = np.array([[0.0, 0.0], [1.0, 0.1], [2.0, 0.0]])
     c, d, nrm, sigma, n, S = fit_lines(pts, np.zeros(3, np.int64), 2, 2)
     line_corners(c, d, nrm, sigma, n, S, np.zeros(1, np.int64), np.ones(1, np.int64), 0.05)

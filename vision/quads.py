@@ -22,6 +22,7 @@ import numpy as np
 
 from vision.chains import Segments
 from vision.edges import ScanRegion
+from vision.kernels import clamping, nearest_pairs
 
 __all__ = ["QuadOptions", "Quads", "find_quads", "side_pairs", "clamp_region", "line_intersection",
            "longest"]
@@ -123,8 +124,18 @@ def _beyond(s0: np.ndarray, s1: np.ndarray, c0: np.ndarray, c1: np.ndarray) -> n
     return np.maximum(0.0, -lo) + np.maximum(0.0, hi - L)
 
 
+def _clamp_matrix(hor: Segments, l0, l1, r0, r1, tol: float, overhang: float) -> np.ndarray:
+    """(P, H) whether horizontal segment h clamps the pair p: :func:`_clamping` in one
+    compiled loop (``vision.kernels.clamping``; at close range ~400 pairs x 600 segments per
+    kind, whose (P, H) numpy arrays cost ~2 ms a kind)."""
+    f = [np.ascontiguousarray(a, np.float64).reshape(-1, 2)
+         for a in (hor.p0_px, hor.p1_px, l0, l1, r0, r1)]
+    return clamping(*f, float(tol), float(overhang))
+
+
 def _clamping(hor: Segments, l0, l1, r0, r1, tol: float, overhang: float) -> np.ndarray:
-    """(P, H) whether horizontal segment h clamps the pair p (meets both side segments).
+    """(P, H) whether horizontal segment h clamps the pair p (meets both side segments): the
+    numpy reference of :func:`_clamp_matrix`.
 
     A bounding-box test first selects the few (pair, segment) combinations that can clamp;
     the line intersections are computed for those only.
@@ -182,6 +193,24 @@ _BLOCK = 1 << 18
 
 def side_pairs(left: Segments, right: Segments, options: QuadOptions = QuadOptions()
                ) -> tuple[np.ndarray, np.ndarray]:
+    """The left / right segment pairs that can form a clamp: ``(li, ri)`` indices (see
+    :func:`_side_pairs_reference`, its numpy formulation), in one compiled loop
+    (``vision.kernels.nearest_pairs``: at close range ~400 x 400 segments, whose pairwise
+    numpy arrays cost 2-3 ms)."""
+    e = np.zeros(0, np.intp)
+    if len(left) == 0 or len(right) == 0:
+        return e, e
+    sel_l, sel_r = longest(left, options.max_segments), longest(right, options.max_segments)
+    f = [np.ascontiguousarray(a, np.float64) for a in
+         (left.p0_px[sel_l], left.p1_px[sel_l], right.p0_px[sel_r], right.p1_px[sel_r])]
+    li, ri = nearest_pairs(*f, min(int(options.neighbours), len(sel_r)),
+                           float(options.min_width_px), float(options.max_width_px),
+                           float(options.min_overlap))
+    return sel_l[li], sel_r[ri]
+
+
+def _side_pairs_reference(left: Segments, right: Segments, options: QuadOptions = QuadOptions()
+                          ) -> tuple[np.ndarray, np.ndarray]:
     """The left / right segment pairs that can form a clamp: ``(li, ri)`` indices.
 
     Each left segment is paired with its ``neighbours`` nearest right segments to its right
@@ -266,8 +295,8 @@ def find_quads(left: Segments, right: Segments, top: Segments, bottom: Segments,
     l0, l1 = left.p0_px[li], left.p1_px[li]
     r0, r1 = right.p0_px[ri], right.p1_px[ri]
     tol = options.tol_px
-    top_ok = _clamping(top, l0, l1, r0, r1, tol, options.max_overhang)
-    bot_ok = _clamping(bottom, l0, l1, r0, r1, tol, options.max_overhang)
+    top_ok = _clamp_matrix(top, l0, l1, r0, r1, tol, options.max_overhang)
+    bot_ok = _clamp_matrix(bottom, l0, l1, r0, r1, tol, options.max_overhang)
     # the extremal clamping segments: highest TOP, lowest BOTTOM (by mid height)
     big = 1e18
     t_y = 0.5 * (top.p0_px[:, 1] + top.p1_px[:, 1]) if len(top) else np.zeros(0)

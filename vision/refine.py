@@ -25,16 +25,17 @@ levels: this verifies a match of few bars against the whole marker.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
 
 from datasets.camera import Camera
-from vision.kernels import edge_points, fit_lines, line_corners
+from vision.kernels import bar_contrasts, edge_points, fit_lines, line_corners, side_table
 from vision.pose import PoseError, homography_from_points
 
-__all__ = ["RefineOptions", "Refined", "top_view", "refine_corners", "shifted_contrasts"]
+__all__ = ["RefineOptions", "Refined", "top_view", "refine_corners", "shifted_contrasts",
+           "reading_order"]
 
 
 @dataclass(frozen=True)
@@ -332,7 +333,7 @@ def _corners(fits, la: np.ndarray, lb: np.ndarray, floor: float):
 def _contrast(tv: _TopView, marker) -> np.ndarray:
     """(B,) mean grey level inside the middle of each bar minus that of the brightest of the
     strips just outside its four sides (``-inf`` where the top view holds no part of them);
-    rectangle means from integral images of the valid top view."""
+    rectangle means of the valid top view (:func:`vision.kernels.bar_contrasts`)."""
     bars = marker.bars
     return _rect_contrast(tv, np.array([b.x_left_m for b in bars]),
                           np.array([b.x_right_m for b in bars]),
@@ -341,7 +342,25 @@ def _contrast(tv: _TopView, marker) -> np.ndarray:
 
 def _rect_contrast(tv: _TopView, xl: np.ndarray, xr: np.ndarray, zn: np.ndarray,
                    zf: np.ndarray) -> np.ndarray:
-    """:func:`_contrast` of the rectangles ``[xl, xr] x [zn, zf]`` (m in R, any shape)."""
+    """:func:`_contrast` of the rectangles ``[xl, xr] x [zn, zf]`` (m in R, any shape): the
+    boxes, their sums over the boxes themselves and the means in one compiled call
+    (:func:`vision.kernels.bar_contrasts`; at close range the top view has millions of pixels
+    and the boxes a fraction of them, so the integral images of
+    :func:`_rect_contrast_reference` -- two float64 passes over all of it, a masked copy when
+    part of it is outside the image -- cost 10-20x more)."""
+    shape = np.broadcast_shapes(np.shape(xl), np.shape(xr), np.shape(zn), np.shape(zf))
+    flat = [np.ascontiguousarray(np.broadcast_to(v, shape), np.float64).ravel()
+            for v in (xl, xr, zn, zf)]
+    out = bar_contrasts(np.ascontiguousarray(tv.image, np.float32),
+                        np.ascontiguousarray(tv.valid, np.bool_), bool(tv.valid.all()),
+                        float(tv.x0_m), float(tv.z0_m), float(tv.sx), float(tv.sz), *flat)
+    return out.reshape(shape)
+
+
+def _rect_contrast_reference(tv: _TopView, xl: np.ndarray, xr: np.ndarray, zn: np.ndarray,
+                             zf: np.ndarray) -> np.ndarray:
+    """:func:`_rect_contrast` as numpy array operations on integral images (its test
+    reference)."""
     hh, ww = tv.image.shape
     all_valid = bool(tv.valid.all())
     if all_valid:
@@ -379,6 +398,22 @@ def _round_top_view(gray: np.ndarray, camera: Camera, marker, H: np.ndarray, o: 
     """The top view of one refinement round under ``H`` and its two smoothed copies:
     ``(tv, along_z, along_x, px_x, px_z)``, ``along_z`` smoothed (1-2-1) along ``z_R`` for the
     sides along the runway, ``along_x`` along ``x_R`` for the near and far sides; ``px_x``,
+    ``px_z`` image px per metre at the marker centre. The smoothed copies are the reference of
+    the edge search (:func:`_edge_points`); :func:`refine_corners` uses
+    :func:`_round_top_view_raw` and smooths only the searched samples
+    (:func:`vision.kernels.edge_points`)."""
+    tv, px_x, px_z = _round_top_view_raw(gray, camera, marker, H, o)
+    k121 = np.array([0.25, 0.5, 0.25], np.float32)
+    along_z = cv2.sepFilter2D(tv.image, -1, np.ones(1, np.float32), k121,
+                              borderType=cv2.BORDER_REPLICATE)  # smoothed along the rows' z
+    along_x = cv2.sepFilter2D(tv.image, -1, k121, np.ones(1, np.float32),
+                              borderType=cv2.BORDER_REPLICATE)
+    return tv, along_z, along_x, px_x, px_z
+
+
+def _round_top_view_raw(gray: np.ndarray, camera: Camera, marker, H: np.ndarray,
+                        o: RefineOptions) -> tuple[_TopView, float, float]:
+    """The top view of one refinement round under ``H``: ``(tv, px_x, px_z)``, ``px_x``,
     ``px_z`` image px per metre at the marker centre."""
     bars = marker.bars
     wmin = min(b.width_m for b in bars)
@@ -393,25 +428,36 @@ def _round_top_view(gray: np.ndarray, camera: Camera, marker, H: np.ndarray, o: 
     pts = _to_image(H, np.array([xc - e, xc + e, xc, xc]), np.array([zc, zc, zc - e, zc + e]))
     px_x = np.linalg.norm(pts[1] - pts[0]) / (2 * e)
     px_z = np.linalg.norm(pts[3] - pts[2]) / (2 * e)
+    if not (np.isfinite(px_x) and np.isfinite(px_z) and px_x > 0.0 and px_z > 0.0):
+        raise PoseError(f"degenerate homography: {px_x:.3g} x {px_z:.3g} px per m at the marker")
     sx = float(np.clip(o.oversample * px_x, o.min_px_per_m, o.max_px_per_m))
     sz = float(np.clip(o.oversample * px_z, o.min_px_per_m, o.max_px_per_m))
     sx = min(sx, o.max_side_px / (x_hi - x_lo))
     sz = min(sz, o.max_side_px / (z_hi - z_lo))
-    # the margins must hold the search and centroid windows of the outer sides
-    mx = (o.search_frac * wmin + o.moment_px / px_x) + 3.0 / sx
-    mz = (o.search_frac_z * lmin + o.moment_px / px_z) + 3.0 / sz
+    # the margins must hold the search and centroid windows of the outer sides; at most half
+    # the marker each (a homography that shrinks the marker far below a pixel made them, and so
+    # the top view, unbounded: 51 TiB asked for, the image fuzzer's finding), so the top view
+    # has at most 2 max_side_px per side
+    mx = min(o.search_frac * wmin + o.moment_px / px_x + 3.0 / sx, 0.5 * (x_hi - x_lo))
+    mz = min(o.search_frac_z * lmin + o.moment_px / px_z + 3.0 / sz, 0.5 * (z_hi - z_lo))
     tv = top_view(gray, camera, H, (min(x_lo, bars[0].x_left_m - mx),
                                     max(x_hi, bars[-1].x_right_m + mx)),
                   (min(z_lo, -mz), max(z_hi, marker.far_z_m + mz)), (sx, sz))
-    k121 = np.array([0.25, 0.5, 0.25], np.float32)
-    along_z = cv2.sepFilter2D(tv.image, -1, np.ones(1, np.float32), k121,
-                              borderType=cv2.BORDER_REPLICATE)  # smoothed along the rows' z
-    along_x = cv2.sepFilter2D(tv.image, -1, k121, np.ones(1, np.float32),
-                              borderType=cv2.BORDER_REPLICATE)
-    return tv, along_z, along_x, px_x, px_z
+    return tv, px_x, px_z
 
 
 def _side_table(marker, tv: _TopView, px_x: float, px_z: float, o: RefineOptions):
+    """:func:`_side_table_reference` in one compiled call (``vision.kernels.side_table``)."""
+    bars = marker.bars
+    n_rows, n_cols = tv.image.shape
+    return side_table(np.array([b.x_left_m for b in bars]), np.array([b.x_right_m for b in bars]),
+                      np.array([b.z_near_m for b in bars]), np.array([b.z_far_m for b in bars]),
+                      float(tv.x0_m), float(tv.z0_m), float(tv.sx), float(tv.sz), int(n_rows),
+                      int(n_cols), float(px_x), float(px_z), float(o.corner_frac),
+                      float(o.search_frac), float(o.search_frac_z), float(o.moment_px))
+
+
+def _side_table_reference(marker, tv: _TopView, px_x: float, px_z: float, o: RefineOptions):
     """The sides of every marker bar to search in the top view ``tv``, as the arrays of
     :func:`vision.kernels.edge_points`: ``(side_index, across, line_lo, line_hi, start, n_pos,
     moment, sign)``, one entry per side (bar * 4 + 0 left, 1 right, 2 near, 3 far) whose lines
@@ -482,12 +528,13 @@ def refine_corners(gray: np.ndarray, camera: Camera, marker, H_RtoU: np.ndarray,
         # the earlier rounds (which place the top view and decide which bars are confirmed)
         # keep the plain centroid
         floor = o.weight_floor_frac if it == int(o.iterations) - 1 else 0.0
-        tv, along_z, along_x, px_x, px_z = _round_top_view(gray, camera, marker, H, o)
-        # every side of every bar in one compiled pass (vision.kernels; _edge_points is the
-        # numpy reference of the same search)
+        tv, px_x, px_z = _round_top_view_raw(gray, camera, marker, H, o)
+        # every side of every bar in one compiled pass, the 1-2-1 smoothing of the searched
+        # samples included (vision.kernels; _edge_points on the smoothed copies of
+        # _round_top_view is the numpy reference of the same search)
         tab = _side_table(marker, tv, px_x, px_z, o)
         uv, side = edge_points(
-            along_z, along_x, tv.valid, np.ascontiguousarray(H, np.float64), tv.x0_m, tv.z0_m,
+            tv.image, tv.valid, np.ascontiguousarray(H, np.float64), tv.x0_m, tv.z0_m,
             tv.sx, tv.sz, *tab, np.where(tab[1], tv.sx / px_x, tv.sz / px_z),
             np.where(tab[1], 0.0, floor), float(o.min_strength))
         fits = _fit_lines(uv, side, 4 * B, int(o.min_points))
@@ -545,3 +592,54 @@ def shifted_contrasts(gray: np.ndarray, camera: Camera, marker, H_RtoU: np.ndarr
     sz = min(sz, o.max_side_px / (z_hi - z_lo))
     tv = top_view(gray, camera, H_RtoU, (x_lo, x_hi), (z_lo, z_hi), (sx, sz))
     return _rect_contrast(tv, xl, xr, np.ascontiguousarray(zn), np.ascontiguousarray(zf))
+
+
+def reading_order(gray: np.ndarray, camera: Camera, marker, corners_px: np.ndarray,
+                  readings: list[np.ndarray], options: RefineOptions = RefineOptions(),
+                  min_bar_px: float = 20.0) -> list[int]:
+    """The order in which to refine the ``readings`` of a match: the reading under which the
+    most marker bars show in the image first, the others after it in their given order.
+
+    ``readings``: (B,) candidate index per marker bar (-1: missing) each, e.g. a match and the
+    same candidates moved by whole bars (``vision.detector``); ``corners_px``: the candidates'
+    distorted corners (M, 4, 2). Per reading, the homography of its candidates' corners places
+    a coarse top view (``oversample`` at most 0.5, i.e. 1/16 of the refinement's samples at the
+    default 2, and at most 10 samples across the narrowest bar) and a bar "shows" where its
+    contrast (:func:`_contrast`) reaches
+    ``min_contrast``. A reading is moved first only when it shows strictly more bars than the
+    first one: a symmetric pattern (septfonds: spacings 4.5, 4.5, 6, 4.5, 4.5 m) matched by
+    three bars ties in the DP, and at 50-70 m the DP's reading was the wrong one in half the
+    frames, which cost a whole refinement (two top-view rounds) confirming only half of the
+    bars before the right one. The order does not change the refinement's result when one
+    reading confirms every bar (stage 5b stops there), only the work before it.
+
+    Only for large bars: when the first reading's candidates are narrower than ``min_bar_px``
+    (median near-edge length, distorted px; default 20, the narrow camera's bars at ~150 m) a
+    refinement costs ~1 ms and the order is kept as given, unscored.
+    """
+    if len(readings) < 2:
+        return list(range(len(readings)))
+    c = corners_px[readings[0][readings[0] >= 0]]
+    if c.size == 0 or np.median(np.linalg.norm(c[:, 1] - c[:, 0], axis=-1)) < min_bar_px:
+        return list(range(len(readings)))
+    # coarse: ~10 samples across the narrowest bar at most (its contrast strips are a quarter
+    # of it wide), whatever the bars' image size
+    wmin = min(b.width_m for b in marker.bars)
+    coarse = replace(options, oversample=min(float(options.oversample), 0.5),
+                     max_px_per_m=max(options.min_px_per_m,
+                                      min(options.max_px_per_m, 10.0 / wmin)))
+    P = marker.corners_inR_m()[:, :, [0, 2]]
+    shown = []
+    for hyp in readings:
+        found = hyp >= 0
+        try:
+            uv0 = camera.intrinsics.undistort_pixels(corners_px[hyp[found]])
+            H0 = homography_from_points(P[found], uv0)
+            tv, _, _ = _round_top_view_raw(gray, camera, marker, H0, coarse)
+            shown.append(int(np.sum(_contrast(tv, marker) >= options.min_contrast)))
+        except (PoseError, np.linalg.LinAlgError):
+            shown.append(-1)
+    best = int(np.argmax(shown))  # the first of the most shown
+    if shown[best] <= shown[0]:
+        return list(range(len(readings)))
+    return [best] + [i for i in range(len(readings)) if i != best]

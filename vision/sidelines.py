@@ -21,6 +21,7 @@ import cv2
 import numpy as np
 
 from datasets.camera import Camera
+from vision.kernels import side_line_fit, side_line_samples
 
 __all__ = ["Polarity", "SideLineOptions", "SideLine", "SideLines", "detect_side_lines"]
 
@@ -112,6 +113,47 @@ def _h(H: np.ndarray, xz: np.ndarray) -> np.ndarray:
 
 def _one_edge(gray: np.ndarray, camera: Camera, H: np.ndarray, x_m: float, sign: float,
               z0: float, z1: float, o: SideLineOptions) -> SideLine:
+    """One runway edge: :func:`_one_edge_reference` with the sampling grid and everything
+    after the image sampling (derivative, peaks, centroids, line fit) in compiled loops
+    (``vision.kernels.side_line_samples`` / ``side_line_fit``): the numpy formulation paid
+    ~0.4 ms a side in the fixed cost of its ~90 small array operations."""
+    zs = np.linspace(z0, z1, o.samples)
+    s = np.arange(-o.search_px - o.moment_px, o.search_px + o.moment_px + o.step_px / 2, o.step_px)
+    H = np.ascontiguousarray(H, np.float64)
+    P, d, ok, pts = side_line_samples(H, float(x_m), zs, s)
+    if ok.sum() < o.min_points:
+        return SideLine.missing("edge not in front of the camera")
+    P, d, pts = P[ok], d[ok], pts[ok]
+    raw = camera.intrinsics.distort_pixels(pts) if camera.intrinsics.has_distortion else pts
+    h, w = gray.shape
+    inside = np.all(np.isfinite(raw), axis=2).all(axis=1)
+    inside &= (raw[..., 0].min(axis=1) >= 0) & (raw[..., 0].max(axis=1) <= w - 1)
+    inside &= (raw[..., 1].min(axis=1) >= 0) & (raw[..., 1].max(axis=1) <= h - 1)
+    if inside.sum() < o.min_points:
+        return SideLine.missing("edge outside the image")
+    P, d, raw = P[inside], d[inside], raw[inside]
+    x0, y0 = int(np.floor(raw[..., 0].min())), int(np.floor(raw[..., 1].min()))
+    x1, y1 = int(np.ceil(raw[..., 0].max())) + 1, int(np.ceil(raw[..., 1].max())) + 1
+    roi = gray[y0:y1 + 1, x0:x1 + 1].astype(np.float32)  # only the sampled region, as float
+    prof = cv2.remap(roi, (raw[..., 0] - x0).astype(np.float32),
+                     (raw[..., 1] - y0).astype(np.float32), cv2.INTER_LINEAR)
+    mode = {Polarity.BRIGHT_INSIDE: int(sign), Polarity.DARK_INSIDE: -int(sign),
+            Polarity.ANY: 0}[o.polarity]
+    n_good, c, u, sigma, n_kept = side_line_fit(
+        np.ascontiguousarray(prof, np.float32), s, np.ascontiguousarray(P),
+        np.ascontiguousarray(d), mode, float(o.step_px), int(round(o.moment_px / o.step_px)),
+        float(o.min_strength), int(o.min_points))
+    if n_good < o.min_points:
+        return SideLine.missing(f"only {int(n_good)} edge points")
+    # the segment: the fitted line at the predicted near and far ends
+    ends = _h(H, np.array([[x_m, z0], [x_m, z1]]))
+    seg = c + ((ends - c) @ u)[:, None] * u[None, :]
+    return SideLine(True, "", seg, float(sigma), int(n_kept))
+
+
+def _one_edge_reference(gray: np.ndarray, camera: Camera, H: np.ndarray, x_m: float,
+                        sign: float, z0: float, z1: float, o: SideLineOptions) -> SideLine:
+    """:func:`_one_edge` as numpy array operations (the test reference of its kernels)."""
     zs = np.linspace(z0, z1, o.samples)
     P = _h(H, np.column_stack([np.full_like(zs, x_m), zs]))
     Px = _h(H, np.column_stack([np.full_like(zs, x_m + 0.1), zs]))

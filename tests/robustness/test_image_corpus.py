@@ -135,3 +135,28 @@ def test_side_pairs_cap_keeps_the_longest_segments_and_indexes_the_originals():
     assert sorted(li) == list(range(n)) and set(ri) == {0}
     li, ri = side_pairs(left, right, QuadOptions(max_segments=5))
     assert len(li) == 5 and all(i % 2 == 1 for i in li) and set(ri) == {0}
+
+
+@pytest.mark.parametrize("scale", [1e-3, 1e-6, 1e-12, 0.0, float("nan")])
+def test_a_homography_that_shrinks_the_marker_is_refused_without_a_huge_top_view(scale):
+    # was (found by the `image` fuzzer, run 4, on damaged JPEGs of a rendered frame): a match
+    # whose homography shrinks the marker far below a pixel made stage 5's top-view margins
+    # (centroid window / px per m) and so the top view unbounded: MemoryError for 51.1 TiB
+    # out of `detect`, and another input 27 s of CPU at 3.9 GB peak RSS; now the margins are
+    # at most half the marker and a degenerate scale is a PoseError
+    import resource
+    import time
+
+    from datasets.camera import load_camera
+    from datasets.runway import load_marker
+    from vision.pose import PoseError
+    from vision.refine import RefineOptions, refine_corners
+
+    gray = np.full((1024, 1280), 100, np.uint8)
+    H = np.array([[scale, 0.0, 640.0], [0.0, scale, 512.0], [0.0, 0.0, 1.0]])
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    t0 = time.process_time()
+    with pytest.raises(PoseError):
+        refine_corners(gray, load_camera("c2land"), load_marker("septfonds"), H, RefineOptions())
+    assert time.process_time() - t0 < 2.0  # 0.2 s measured at 1e-3, ~0 below
+    assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before < 500_000  # kB
