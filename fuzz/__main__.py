@@ -24,6 +24,27 @@ from pathlib import Path
 #: packages whose code atheris instruments for coverage
 INSTRUMENTED = ["datasets", "vision", "fusion", "faults", "fuzz", "pymavlink", "mcap", "tomllib",
                 "pydantic"]
+#: ... except the modules of numba kernels: numba compiles a function from its bytecode, and
+#: cannot type the coverage calls atheris puts into it (every call of a kernel then raised
+#: numba's TypingError; ``tests/robustness/test_fuzz_harness.py`` keeps this list complete)
+NOT_INSTRUMENTED = ["vision.kernels"]
+#: targets instrumented for coverage only, without atheris' comparison (dataflow) tracing, which
+#: keeps the result of every traced comparison of numpy arrays alive (atheris 2.3: 200 calls of
+#: ``return a > 0`` on a 1 MB array grow RSS by 200 MB): the detector under ``image`` grew by
+#: ~2.4 MB per input and reached the 4 GB RSS limit after ~1,100 inputs
+NO_DATAFLOW = {"image"}
+
+
+def instrumentation(target: str):
+    """The context manager that instruments the imports for ``target``."""
+    import atheris
+
+    if target in NO_DATAFLOW:  # instrument_imports always traces dataflow
+        from atheris.import_hook import HookManager
+
+        return HookManager({p.split(".")[0] for p in INSTRUMENTED}, set(NOT_INSTRUMENTED), True,
+                           trace_dataflow=False)
+    return atheris.instrument_imports(include=INSTRUMENTED, exclude=NOT_INSTRUMENTED)
 
 
 def _usage() -> str:
@@ -49,7 +70,7 @@ def main(argv: list[str]) -> int:
         print("python -m fuzz needs atheris: pip install atheris (the 'fuzz' extra)",
               file=sys.stderr)
         return 2
-    with atheris.instrument_imports(include=INSTRUMENTED):
+    with instrumentation(name):
         from fuzz import targets
         import datasets.logs  # noqa: F401 - imported here to be instrumented
         import datasets.config  # noqa: F401
