@@ -11,6 +11,12 @@ as ``runwaynav replay`` does (log defaults, GNSS latency, site runway), in this 
   decoder, the reader's path before ``datasets.logs.dataflash``), with their ratios;
 * the factor-graph filter and the EKF baseline: log duration / process CPU time of the pushes
   (the real-time factor; CPU time because the machine is shared), and the fused counts;
+* the full replay of each (the read plus the filter's pushes, least CPU time of 2 runs of the
+  filter): its real-time factor, against the issue's 100x, and its ratio to the parse alone
+  (the old numpy EKF is not kept in the tree, so no before-figure is measured here: see
+  ``docs/fusion.md`` for it); the filters' first construction in the process (the EKF's:
+  numba's import and its compiled kernels loaded from the cache, a compile when the cache is
+  stale) is printed apart, and added in a last figure;
 * a baseline in the same process: GTSAM preintegration of the same IMU samples alone, so the
   ratio filter / preintegration can be compared across machines.
 
@@ -126,16 +132,30 @@ def main() -> None:
               f"real time); pymavlink DFReader {theirs:6.3f} s ({duration / theirs:6.1f}x): "
               f"{theirs / ours:5.1f}x faster")
     print(f"  preintegration baseline    {base_cpu:6.3f} s CPU")
+    full = {}
     for est in ("graph", "ekf"):
+        c0 = time.process_time()
         filt = replay.make_filter(est, options, rig.runway, log.metadata, rig.cameras)
+        build_cpu = time.process_time() - c0
         run = replay.run_filter(filt, inputs, f"bench {est}")
+        again = replay.run_filter(
+            replay.make_filter(est, options, rig.runway, log.metadata, rig.cameras), inputs,
+            f"bench {est}")
+        cpu = min(run.cpu_s, again.cpu_s)
         counts = replay.measurement_counts(run.outputs)
         fused = ", ".join(f"{k} {v['fused']}" for k, v in counts.items() if v["fused"])
-        print(f"  {est:<6} filter CPU {run.cpu_s:6.2f} s: {duration / run.cpu_s:6.1f}x real time "
-              f"(with the read {duration / (run.cpu_s + read_cpu):6.1f}x), "
-              f"{run.cpu_s / base_cpu:7.0f}x the preintegration; update ms median "
+        print(f"  {est:<6} filter CPU {cpu:6.2f} s: {duration / cpu:6.1f}x real time "
+              f"(with the read {duration / (cpu + read_cpu):6.1f}x), "
+              f"{cpu / base_cpu:7.0f}x the preintegration; update ms median "
               f"{np.median(getattr(filt, 'update_ms', None) or run.push_ms['other']):.2f}; "
-              f"fused {fused}")
+              f"fused {fused}; first construction {build_cpu:.2f} s CPU")
+        full[est] = (cpu + read_cpu, build_cpu)
+    for est, (cpu, build_cpu) in full.items():
+        print(f"  full replay, {est:<5} read + filter {cpu:6.2f} s CPU: {duration / cpu:6.1f}x real "
+              f"time ({'meets' if duration / cpu >= 100 else 'misses'} the 100x target), "
+              f"{cpu / parse_cpu:5.1f}x the parse alone; with DFReader's read "
+              f"{duration / (cpu - read_cpu + ref_cpu):6.1f}x, with the first construction "
+              f"{duration / (cpu + build_cpu):6.1f}x")
 
 
 if __name__ == "__main__":

@@ -52,6 +52,18 @@ one older than the history is rejected (``too_old``). With
 ``EkfOptions.delay_compensation = False`` every measurement is instead fused at its
 *arrival* time, as a naive filter does (for comparison).
 
+**Speed.** The propagation step, the innovation covariance with its NIS, and the update
+(Joseph form and reset) are compiled numba kernels (``_propagate_nb``, ``_innovation_nb``,
+``_update_nb``; ``cache=True``, loaded by :func:`warm_up` when the first filter is built:
+0.2-0.5 s from the cache, about 15 s to compile when it is missing or stale), the same
+formulas in the same order as the numpy they replaced (``tests/test_ekf.py`` compares them),
+and the published quaternion is computed without scipy (``_quat_wxyz``). On
+``dronekit_la_testdata_log171.bin`` (242.6 s, 11,916 IMU samples and 26,785 propagation steps,
+the delayed GNSS fixes' replays included) this EKF takes 1.05 s of CPU against 3.98 s for the
+numpy one in the same process, with the same decisions and estimates within 3e-11 m
+(2026-12-15, ``docs/fusion.md``, "Measured"). What is left is mostly Python: the measurement
+models, the IMU monitor's checks, the outputs and the checkpoint copies.
+
 Outputs: per IMU sample the current state (:class:`fusion.outputs.StateEstimate`); the final
 filtered state of the first IMU sample at or after every multiple of ``node_spacing_s``, once
 it leaves the history (no later measurement can change it any more), as a
@@ -68,11 +80,12 @@ from dataclasses import dataclass, field, replace
 from typing import Any, Iterable, Mapping
 
 import gtsam
+import numba
 import numpy as np
 from scipy import stats
 
 from datasets.camera import Camera
-from datasets.frames import R_from_euler, R_from_quat_wxyz, quat_wxyz_from_R, so3_exp
+from datasets.frames import R_from_euler, R_from_quat_wxyz
 from datasets.geodesy import normal_gravity_mps2
 from datasets.records import (
     BaroSample, CameraExposure, CameraFrame, GnssFix, GnssFixType, IlsDeviation, ImuSample,
@@ -91,7 +104,7 @@ from fusion.filter import GNSS_DEFAULT_ACCURACY, MAX_RANGE_M
 from fusion.imu_monitor import AidRejectionMonitor, ImuMonitor, bridge_noise
 from fusion.outputs import AidStatus, FilterEvent, Reason, Sensor, SmoothedState, StateEstimate
 
-__all__ = ["EkfOptions", "EkfState", "EkfFilter", "N_ERR", "gate_threshold"]
+__all__ = ["EkfOptions", "EkfState", "EkfFilter", "N_ERR", "gate_threshold", "warm_up"]
 
 NS = 1_000_000_000
 #: Error-state size and slices.
@@ -180,13 +193,25 @@ class EkfState:
             P = full
         if P.shape != (N_ERR, N_ERR) or not np.all(np.isfinite(P)):
             raise ValueError(f"EkfState.P must be a finite {N_ERR}x{N_ERR} (or 16x16) matrix")
-        self.P = P
+        self.P = np.ascontiguousarray(P)
+        # C-ordered float64 arrays: the compiled propagation and update change them in place
+        for name, shape in (("R_BtoN", (3, 3)), ("p_BinN_m", (3,)), ("v_BinN_mps", (3,)),
+                            ("b_acc_mps2", (3,)), ("b_gyro_radps", (3,)),
+                            ("b_gnss_inN_m", (3,)), ("b_ils_ddm", (2,))):
+            a = np.ascontiguousarray(getattr(self, name), dtype=float)
+            if a.shape != shape:
+                raise ValueError(f"EkfState.{name} must have shape {shape}, got {a.shape}")
+            setattr(self, name, a)
 
     def copy(self) -> EkfState:
-        return EkfState(self.t_ns, self.R_BtoN.copy(), self.p_BinN_m.copy(),
-                        self.v_BinN_mps.copy(), self.b_acc_mps2.copy(), self.b_gyro_radps.copy(),
-                        float(self.b_baro_m), self.P.copy(), self.b_gnss_inN_m.copy(),
-                        self.b_ils_ddm.copy(), self.gnss_bias_active)
+        c = EkfState.__new__(EkfState)  # the arrays were checked when this state was made
+        c.t_ns, c.b_baro_m = self.t_ns, float(self.b_baro_m)
+        c.gnss_bias_active = self.gnss_bias_active
+        c.R_BtoN, c.P = self.R_BtoN.copy(), self.P.copy()
+        c.p_BinN_m, c.v_BinN_mps = self.p_BinN_m.copy(), self.v_BinN_mps.copy()
+        c.b_acc_mps2, c.b_gyro_radps = self.b_acc_mps2.copy(), self.b_gyro_radps.copy()
+        c.b_gnss_inN_m, c.b_ils_ddm = self.b_gnss_inN_m.copy(), self.b_ils_ddm.copy()
+        return c
 
     @property
     def pose(self) -> gtsam.Pose3:
@@ -276,6 +301,7 @@ class EkfFilter:
         self._imu: list[ImuSample] = []
         self._imu_t: list[int] = []
         self._cps: list[EkfState] = []  # checkpoints, by time
+        self._cps_t: list[int] = []  # their times
         self._log: list[_Meas] = []  # by (t_ns, seq)
         self._log_keys: list[tuple[int, int]] = []
         self._seq = itertools.count()
@@ -292,6 +318,12 @@ class EkfFilter:
         self._ils_bias_var = options.ils_bias_fraction * np.array(
             [fo.loc_sigma_ddm ** 2, fo.gs_sigma_ddm ** 2])
         self._gnss_bias_var: np.ndarray | None = None  # from the first GNSS fix
+        self._q_noise: Any = None  # the IMU noise self._q_rate_cache was computed for
+        self._q_rate_cache = np.zeros(16)
+        self._tau_gnss_s = float(options.gnss_bias_tau_s)
+        self._tau_ils_s = float(options.ils_bias_tau_s)
+        self._history_ns = options.history_ns
+        warm_up()
         self._last_final_cell = -(2 ** 62)  # grid cell of the last SmoothedState published
         # IMU-fault monitoring (fusion.imu_monitor), as in NavigationFilter
         self._imu_mon = ImuMonitor(fo.imu_monitor, noiseless=md.get("noise") == "false")
@@ -387,7 +419,7 @@ class EkfFilter:
         fault's onset are replaced by the bridge and the filter restarts from the next aids."""
         mon = self._imu_mon
         f, w = s.f_BinB_mps2, s.omega_BinB_radps
-        if not (np.all(np.isfinite(f)) and np.all(np.isfinite(w))):
+        if not (np.isfinite(f).all() and np.isfinite(w).all()):
             return s
         for ch in mon.check(s.t_ns, f, w):
             if ch.faulty:
@@ -451,6 +483,7 @@ class EkfFilter:
         self._publish_final(self._cps)
         self._state = None
         self._cps = []
+        self._cps_t = []
         self._log = [m for m in self._log if m.decision is None]
         self._log_keys = [(m.t_ns, m.seq) for m in self._log]
         self._last_vision = None
@@ -493,7 +526,7 @@ class EkfFilter:
             self._log.insert(i, m)
             self._log_keys.insert(i, key)
         if t_c <= t_last:
-            k = bisect.bisect_right([c.t_ns for c in self._cps], t_c) - 1
+            k = bisect.bisect_right(self._cps_t, t_c) - 1
             self._replay(max(k, 0))
 
     def _start_or_refuse(self, record: Record) -> None:
@@ -520,6 +553,7 @@ class EkfFilter:
         IMU sample, saving a checkpoint at every IMU sample time passed."""
         x = self._cps[k0].copy()
         del self._cps[k0 + 1:]
+        del self._cps_t[k0 + 1:]
         mi = bisect.bisect_left(self._log_keys, (x.t_ns, -1))
         si = bisect.bisect_right(self._imu_t, x.t_ns)  # first sample after the checkpoint
         t_last = self._imu_t[-1]
@@ -535,6 +569,7 @@ class EkfFilter:
                 break
             self._propagate(x, si - 1, t_next)
             self._cps.append(x.copy())
+            self._cps_t.append(x.t_ns)
             si += 1
         self._state = x
 
@@ -546,43 +581,28 @@ class EkfFilter:
         s = self._imu[k]
         f = s.f_BinB_mps2 - x.b_acc_mps2
         w = s.omega_BinB_radps - x.b_gyro_radps
-        R = x.R_BtoN
-        a = R @ f + self.g_inN
-        # the navigation block (15 states); baro, GNSS and ILS errors are decoupled in A
-        A = np.zeros((15, 15))
-        A[TH, TH] = -_skew(w)
-        A[TH, BG] = -_I3
-        A[TR, TR] = A[TH, TH]
-        A[TR, VE] = R.T
-        A[VE, TH] = -R @ _skew(f)
-        A[VE, BA] = -R
-        Ad = A * dt
-        Phi = np.eye(N_ERR)
-        Phi[:15, :15] += Ad + 0.5 * (Ad @ Ad)
-        opt = self.options
-        phi_g = math.exp(-dt / opt.gnss_bias_tau_s)
-        phi_l = math.exp(-dt / opt.ils_bias_tau_s)
-        Phi[GB, GB] = np.eye(3) * phi_g
-        Phi[LB, LB] = np.eye(2) * phi_l
-        n = self.imu_noise
-        fo = opt.fusion
-        q = np.zeros(N_ERR)
-        q[TH] = n.gyro_noise_density ** 2 * dt
-        q[VE] = (n.accel_noise_density ** 2 + n.integration_sigma ** 2) * dt
-        q[BA] = n.accel_bias_rw ** 2 * dt
-        q[BG] = n.gyro_bias_rw ** 2 * dt
-        q[BZ] = fo.baro_bias_rw_m ** 2 * dt
-        if x.gnss_bias_active:
-            q[GB] = self._gnss_bias_var * (1.0 - phi_g * phi_g)
-        q[LB] = self._ils_bias_var * (1.0 - phi_l * phi_l)
-        x.P = Phi @ x.P @ Phi.T + np.diag(q)
-        x.P = 0.5 * (x.P + x.P.T)
-        x.p_BinN_m = x.p_BinN_m + x.v_BinN_mps * dt + 0.5 * a * dt * dt
-        x.v_BinN_mps = x.v_BinN_mps + a * dt
-        x.R_BtoN = R @ so3_exp(w * dt)
-        x.b_gnss_inN_m = x.b_gnss_inN_m * phi_g
-        x.b_ils_ddm = x.b_ils_ddm * phi_l
+        # in place: x is the replay's own copy (checkpoints and published states are copies)
+        _propagate_nb(x.P, x.R_BtoN, x.p_BinN_m, x.v_BinN_mps, x.b_gnss_inN_m, x.b_ils_ddm,
+                      f, w, self.g_inN, dt, self._q_rate(),
+                      _ZERO3 if self._gnss_bias_var is None else self._gnss_bias_var,
+                      self._ils_bias_var, bool(x.gnss_bias_active), self._tau_gnss_s,
+                      self._tau_ils_s)
         x.t_ns = t_to
+
+    def _q_rate(self) -> np.ndarray:
+        """Noise power per second of the first 16 error states (gyro white noise, none on the
+        position, accelerometer white noise with the integration sigma, the random walks of the
+        accelerometer, gyro and baro biases), for the current IMU noise."""
+        n = self.imu_noise
+        if self._q_noise is not n:
+            q = np.zeros(16)
+            q[TH] = n.gyro_noise_density ** 2
+            q[VE] = n.accel_noise_density ** 2 + n.integration_sigma ** 2
+            q[BA] = n.accel_bias_rw ** 2
+            q[BG] = n.gyro_bias_rw ** 2
+            q[BZ] = self.options.fusion.baro_bias_rw_m ** 2
+            self._q_noise, self._q_rate_cache = n, q
+        return self._q_rate_cache
 
     # --- fusion --------------------------------------------------------------------------------
     def _settings(self, sensor: Sensor) -> SensorFusion:
@@ -609,45 +629,38 @@ class EkfFilter:
             self._status(m.sensor, m.record, np.zeros(0), np.zeros((0, 0)), math.nan, False,
                          rej.reason, rej.detail, arrival=m.arrival_t_ns)
             return
-        Rm = Rm * settings.sigma_scale ** 2
-        S = H @ x.P @ H.T + Rm
-        S = 0.5 * (S + S.T)
-        try:
-            S_inv_y = np.linalg.solve(S, y)
-        except np.linalg.LinAlgError:
-            m.decision = False
-            self._status(m.sensor, m.record, y, S, math.nan, False, Reason.BAD_VALUE,
-                         "singular innovation covariance", arrival=m.arrival_t_ns)
+        Rm = np.asarray(Rm, dtype=float) * settings.sigma_scale ** 2
+        y = np.asarray(y, dtype=float)
+        S, nis, regular = _innovation_nb(x.P, H, Rm, y)
+        if not regular:
+            self._refuse_singular(m, y, S)
             return
-        ratio = float(y @ S_inv_y) / gate_threshold(settings.gate_sigma, len(y))
+        ratio = nis / gate_threshold(settings.gate_sigma, len(y))
         if first:
             reason = None if ratio <= 1.0 else Reason.GATE
             if m.sensor in (Sensor.LOCALIZER, Sensor.GLIDESLOPE):
-                reason = self._ils_checks(m, float(y @ S_inv_y), reason)
+                reason = self._ils_checks(m, nis, reason)
             m.decision = reason is None
             self._status(m.sensor, m.record, y, S, ratio, m.decision, reason, arrival=m.arrival_t_ns)
             if not m.decision:
                 return
-        K = np.linalg.solve(S, H @ x.P).T  # P H^T S^-1 (S symmetric)
-        dx = K @ y
-        I_KH = np.eye(N_ERR) - K @ H
-        x.P = I_KH @ x.P @ I_KH.T + K @ Rm @ K.T
-        x.P = 0.5 * (x.P + x.P.T)
-        # error-state reset: the errors are re-expressed at the corrected nominal state,
-        # dtheta+ = Jr(dtheta_hat) (dtheta - dtheta_hat), dt+ = Exp(-dtheta_hat) (dt - dt_hat)
-        G = np.eye(N_ERR)
-        G[TH, TH] = np.eye(3) - 0.5 * _skew(dx[TH])
-        G[TR, TR] = so3_exp(-dx[TH])
-        x.P = G @ x.P @ G.T
-        R_old = x.R_BtoN
-        x.R_BtoN = R_old @ so3_exp(dx[TH])
-        x.p_BinN_m = x.p_BinN_m + R_old @ dx[TR]
+        try:
+            dx, dp_inN = _update_nb(x.P, H, Rm, S, y, x.R_BtoN)  # P and R_BtoN in place
+        except np.linalg.LinAlgError:  # S not finite (a re-fused measurement): x unchanged
+            self._refuse_singular(m, y, S)
+            return
+        x.p_BinN_m = x.p_BinN_m + dp_inN
         x.v_BinN_mps = x.v_BinN_mps + dx[VE]
         x.b_acc_mps2 = x.b_acc_mps2 + dx[BA]
         x.b_gyro_radps = x.b_gyro_radps + dx[BG]
         x.b_baro_m = float(x.b_baro_m + dx[15])
         x.b_gnss_inN_m = x.b_gnss_inN_m + dx[GB]
         x.b_ils_ddm = x.b_ils_ddm + dx[LB]
+
+    def _refuse_singular(self, m: _Meas, y: np.ndarray, S: np.ndarray) -> None:
+        m.decision = False
+        self._status(m.sensor, m.record, y, S, math.nan, False, Reason.BAD_VALUE,
+                     "singular innovation covariance", arrival=m.arrival_t_ns)
 
     def _model(self, x: EkfState, m: _Meas, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(y = z - h(x), H (k, N_ERR), R (k, k))`` of a measurement at state ``x``.
@@ -664,7 +677,7 @@ class EkfFilter:
             if not (h_acc > 0.0 and v_acc > 0.0):
                 raise _Reject(Reason.BAD_VALUE, "non-positive reported position accuracy")
             z = self.frame.geodetic_to_ned(rec.lat_deg, rec.lon_deg, rec.height_m)
-            if not (np.all(np.isfinite(z)) and np.linalg.norm(z) <= MAX_RANGE_M):
+            if not (np.isfinite(z).all() and np.linalg.norm(z) <= MAX_RANGE_M):
                 raise _Reject(Reason.BAD_VALUE, f"fix {np.linalg.norm(z):.0f} m from the runway")
             acc2 = np.array([h_acc ** 2, h_acc ** 2, v_acc ** 2])
             frac = self.options.gnss_bias_fraction
@@ -745,7 +758,7 @@ class EkfFilter:
             except ValueError as exc:  # singular covariance, PointBehindCameraError
                 raise _Reject(Reason.BAD_VALUE, str(exc)) from None
             H = _pose_rows(J)
-        if not np.all(np.isfinite(y)):
+        if not np.isfinite(y).all():
             raise _Reject(Reason.BAD_VALUE, "measurement not finite")
         return y, H, Rm
 
@@ -840,6 +853,7 @@ class EkfFilter:
         if not np.any(x.P[LB, LB]):
             x.P[LB, LB] = np.diag(self._ils_bias_var)
         self._cps = [x.copy()]
+        self._cps_t = [x.t_ns]
         self._state = x.copy()
         self._start_t = x.t_ns
         self._log = [m for m in self._log if m.t_ns >= x.t_ns]
@@ -848,12 +862,13 @@ class EkfFilter:
 
     def _trim(self) -> None:
         """Drop history older than ``history_s`` before the newest IMU sample."""
-        cutoff = self._imu_t[-1] - self.options.history_ns
+        cutoff = self._imu_t[-1] - self._history_ns
         if self._cps:
-            k = bisect.bisect_right([c.t_ns for c in self._cps], cutoff) - 1
+            k = bisect.bisect_right(self._cps_t, cutoff) - 1
             if k > 0:
                 self._publish_final(self._cps[:k])
                 del self._cps[:k]
+                del self._cps_t[:k]
             cutoff = self._cps[0].t_ns
         i = bisect.bisect_right(self._imu_t, cutoff) - 1  # keep the sample holding at cutoff
         if i > 0:
@@ -875,7 +890,7 @@ class EkfFilter:
             self._last_final_cell = cell
             self._out.append(SmoothedState(
                 t_ns=c.t_ns, p_BinN_m=c.p_BinN_m.copy(), v_BinN_mps=c.v_BinN_mps.copy(),
-                q_BtoN_wxyz=quat_wxyz_from_R(c.R_BtoN), b_acc_mps2=c.b_acc_mps2.copy(),
+                q_BtoN_wxyz=_quat_wxyz(c.R_BtoN), b_acc_mps2=c.b_acc_mps2.copy(),
                 b_gyro_radps=c.b_gyro_radps.copy(), b_baro_m=float(c.b_baro_m), grid=True,
                 cov_pose=c.P[:6, :6].copy(), cov_vel=c.P[VE, VE].copy(),
             ))
@@ -884,7 +899,7 @@ class EkfFilter:
         x = self._state
         return StateEstimate(
             t_ns=x.t_ns, p_BinN_m=x.p_BinN_m.copy(), v_BinN_mps=x.v_BinN_mps.copy(),
-            q_BtoN_wxyz=quat_wxyz_from_R(x.R_BtoN), b_acc_mps2=x.b_acc_mps2.copy(),
+            q_BtoN_wxyz=_quat_wxyz(x.R_BtoN), b_acc_mps2=x.b_acc_mps2.copy(),
             b_gyro_radps=x.b_gyro_radps.copy(), b_baro_m=float(x.b_baro_m), node_t_ns=x.t_ns,
             cov_pose=x.P[:6, :6].copy(), cov_vel=x.P[VE, VE].copy(),
         )
@@ -914,7 +929,7 @@ class _Reject(Exception):
         super().__init__(detail)
 
 
-_I3 = np.eye(3)
+_ZERO3 = np.zeros(3)
 
 
 def _pose_rows(J: np.ndarray) -> np.ndarray:
@@ -924,10 +939,6 @@ def _pose_rows(J: np.ndarray) -> np.ndarray:
     return H
 
 
-def _skew(v: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-
-
 def _vec3(text: str | None) -> np.ndarray:
     if text is None:
         return np.zeros(3)
@@ -935,3 +946,169 @@ def _vec3(text: str | None) -> np.ndarray:
     if v.shape != (3,) or not np.all(np.isfinite(v)):
         raise ValueError(f"a lever arm in the metadata must be 3 finite numbers, got {text!r}")
     return v
+
+
+# --- compiled kernels (numba, ``cache=True``) -------------------------------------------------
+# The propagation runs once per IMU sample and again for every sample a delayed measurement's
+# replay passes (log171: 26,785 steps for 11,916 samples); the update once per fused aid. In
+# numpy each was dozens of small-array operations, each paying the interpreter's cost on a
+# 21 x 21 matrix; here each is one call. The formulas are the module docstring's, in the same
+# order (``tests/test_ekf.py`` checks both kernels against their numpy formulation).
+
+@numba.njit(cache=True, nogil=True)
+def _so3_exp_nb(wx: float, wy: float, wz: float) -> np.ndarray:
+    """``datasets.frames.so3_exp`` (Rodrigues; series near zero) of ``(wx, wy, wz)``."""
+    K = np.array([[0.0, -wz, wy], [wz, 0.0, -wx], [-wy, wx, 0.0]])
+    K2 = K @ K
+    th2 = wx * wx + wy * wy + wz * wz
+    E = np.eye(3)
+    if th2 < 1e-12:
+        return E + K + 0.5 * K2
+    th = math.sqrt(th2)
+    return E + (math.sin(th) / th) * K + ((1.0 - math.cos(th)) / th2) * K2
+
+
+@numba.njit(cache=True, nogil=True)
+def _propagate_nb(P: np.ndarray, R: np.ndarray, p: np.ndarray, v: np.ndarray, b_gnss: np.ndarray,
+                  b_ils: np.ndarray, f: np.ndarray, w: np.ndarray, g: np.ndarray, dt: float,
+                  q_rate: np.ndarray, gnss_var: np.ndarray, ils_var: np.ndarray,
+                  gnss_active: bool, tau_gnss_s: float, tau_ils_s: float) -> None:
+    """One strapdown + covariance step of ``dt`` s, in place (module docstring, Propagation).
+
+    ``f``, ``w``: the bias-corrected specific force and rate held over the step; ``q_rate``
+    (16): the white and random-walk noise powers per second of the first 16 error states."""
+    a = R @ f + g
+    # the navigation block (15 states); baro, GNSS and ILS errors are decoupled in A
+    A = np.zeros((15, 15))
+    Sw = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    Sf = np.array([[0.0, -f[2], f[1]], [f[2], 0.0, -f[0]], [-f[1], f[0], 0.0]])
+    RSf = R @ Sf
+    for i in range(3):
+        A[i, 12 + i] = -1.0
+        for j in range(3):
+            A[i, j] = -Sw[i, j]
+            A[3 + i, 3 + j] = -Sw[i, j]
+            A[3 + i, 6 + j] = R[j, i]
+            A[6 + i, j] = -RSf[i, j]
+            A[6 + i, 9 + j] = -R[i, j]
+    Ad = A * dt
+    Phi = np.eye(21)
+    Phi[:15, :15] += Ad + 0.5 * (Ad @ Ad)
+    phi_g = math.exp(-dt / tau_gnss_s)
+    phi_l = math.exp(-dt / tau_ils_s)
+    q = np.zeros(21)
+    for i in range(16):
+        q[i] = q_rate[i] * dt
+    for i in range(3):
+        Phi[16 + i, 16 + i] = phi_g
+        if gnss_active:
+            q[16 + i] = gnss_var[i] * (1.0 - phi_g * phi_g)
+    for i in range(2):
+        Phi[19 + i, 19 + i] = phi_l
+        q[19 + i] = ils_var[i] * (1.0 - phi_l * phi_l)
+    Pn = Phi @ P @ Phi.T
+    for i in range(21):
+        Pn[i, i] += q[i]
+    for i in range(21):
+        for j in range(21):
+            P[i, j] = 0.5 * (Pn[i, j] + Pn[j, i])
+    E = _so3_exp_nb(w[0] * dt, w[1] * dt, w[2] * dt)
+    Rn = R @ E
+    for i in range(3):
+        p[i] = p[i] + v[i] * dt + 0.5 * a[i] * dt * dt
+        v[i] = v[i] + a[i] * dt
+        b_gnss[i] = b_gnss[i] * phi_g
+        for j in range(3):
+            R[i, j] = Rn[i, j]
+    for i in range(2):
+        b_ils[i] = b_ils[i] * phi_l
+
+
+@numba.njit(cache=True, nogil=True)
+def _innovation_nb(P: np.ndarray, H: np.ndarray, Rm: np.ndarray,
+                   y: np.ndarray) -> tuple[np.ndarray, float, bool]:
+    """``(S, NIS, regular)``: ``S = H P H^T + R`` symmetrised and ``y^T S^-1 y``. As numpy's
+    ``solve`` does, an ``S`` that is not finite gives a NaN NIS (the gate then refuses it) and a
+    singular one ``regular = False``."""
+    S0 = H @ P @ H.T + Rm
+    S = 0.5 * (S0 + S0.T)
+    if not np.all(np.isfinite(S)):
+        return S, np.nan, True
+    try:
+        S_inv_y = np.linalg.solve(S, y)
+    except Exception:  # numba's LinAlgError: singular to machine precision
+        return S, np.nan, False
+    return S, float(np.dot(y, S_inv_y)), True
+
+
+@numba.njit(cache=True, nogil=True)
+def _update_nb(P: np.ndarray, H: np.ndarray, Rm: np.ndarray, S: np.ndarray, y: np.ndarray,
+               R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Joseph-form update of ``P`` and the error-state reset, in place (module docstring,
+    Update); the attitude ``R`` is corrected in place too. Returns the correction ``dx`` (21)
+    and the position correction in N, ``R_old dx[TR]``, which the caller adds to the rest of
+    the nominal state."""
+    K = np.ascontiguousarray(np.linalg.solve(S, H @ P).T)  # P H^T S^-1 (S symmetric)
+    dx = K @ y
+    I_KH = np.eye(21) - K @ H
+    Pj = I_KH @ P @ I_KH.T + K @ Rm @ K.T
+    Ps = 0.5 * (Pj + Pj.T)
+    # error-state reset: the errors are re-expressed at the corrected nominal state,
+    # dtheta+ = Jr(dtheta_hat) (dtheta - dtheta_hat), dt+ = Exp(-dtheta_hat) (dt - dt_hat)
+    G = np.eye(21)
+    d0, d1, d2 = dx[0], dx[1], dx[2]
+    Sd = np.array([[0.0, -d2, d1], [d2, 0.0, -d0], [-d1, d0, 0.0]])
+    G[:3, :3] = np.eye(3) - 0.5 * Sd
+    G[3:6, 3:6] = _so3_exp_nb(-d0, -d1, -d2)
+    Pr = G @ Ps @ G.T
+    for i in range(21):
+        for j in range(21):
+            P[i, j] = Pr[i, j]
+    dp_inN = R @ dx[3:6]
+    Rn = R @ _so3_exp_nb(d0, d1, d2)
+    for i in range(3):
+        for j in range(3):
+            R[i, j] = Rn[i, j]
+    return dx, dp_inN
+
+
+def _quat_wxyz(R: np.ndarray) -> np.ndarray:
+    """``datasets.frames.quat_wxyz_from_R`` of one rotation matrix (w >= 0), without scipy's
+    per-call overhead: Markley's method as scipy's ``Rotation.from_matrix`` (the largest of the
+    trace and the diagonal picks the formula), for the orthogonal matrices the filter keeps."""
+    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = R.tolist()
+    tr = m00 + m11 + m22
+    best = max(m00, m11, m22, tr)
+    if best == m00:
+        x, y, z, w = 1.0 - tr + 2.0 * m00, m10 + m01, m20 + m02, m21 - m12
+    elif best == m11:
+        x, y, z, w = m01 + m10, 1.0 - tr + 2.0 * m11, m21 + m12, m02 - m20
+    elif best == m22:
+        x, y, z, w = m02 + m20, m12 + m21, 1.0 - tr + 2.0 * m22, m10 - m01
+    else:
+        x, y, z, w = m21 - m12, m02 - m20, m10 - m01, 1.0 + tr
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    if w < 0.0:
+        n = -n
+    return np.array([w / n, x / n, y / n, z / n])
+
+
+_warm = False
+
+
+def warm_up() -> None:
+    """Load (or compile) the kernels now, with the argument types the filter passes: numba
+    loads a kernel's cached machine code at its first call (0.2-0.4 s; a compile, about 10 s,
+    when the cache is missing or stale), which would otherwise fall on the first IMU sample
+    after the start. Called once per process by :class:`EkfFilter`'s constructor."""
+    global _warm
+    if _warm:
+        return
+    P, R, z3, z2 = np.eye(N_ERR), np.eye(3), np.zeros(3), np.zeros(2)
+    _propagate_nb(P, R, z3.copy(), z3.copy(), z3.copy(), z2.copy(), z3, z3, z3, 0.01,
+                  np.zeros(16), z3, z2, True, 120.0, 30.0)
+    H = np.zeros((1, N_ERR))
+    H[0, 0] = 1.0
+    _innovation_nb(P, H, np.eye(1), np.zeros(1))
+    _update_nb(P, H, np.eye(1), np.eye(1) * 2.0, np.zeros(1), R)
+    _warm = True

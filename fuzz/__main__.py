@@ -27,7 +27,7 @@ INSTRUMENTED = ["datasets", "vision", "fusion", "faults", "fuzz", "pymavlink", "
 #: ... except the modules of numba kernels: numba compiles a function from its bytecode, and
 #: cannot type the coverage calls atheris puts into it (every call of a kernel then raised
 #: numba's TypingError; ``tests/robustness/test_fuzz_harness.py`` keeps this list complete)
-NOT_INSTRUMENTED = ["vision.kernels"]
+NOT_INSTRUMENTED = ["vision.kernels", "fusion.ekf"]
 #: targets instrumented for coverage only, without atheris' comparison (dataflow) tracing, which
 #: keeps the result of every traced comparison of numpy arrays alive (atheris 2.3: 200 calls of
 #: ``return a > 0`` on a 1 MB array grow RSS by 200 MB): the detector under ``image`` grew by

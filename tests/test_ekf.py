@@ -359,3 +359,189 @@ def test_ekf_ils_beam_checks_keep_the_covariance_honest_under_beam_bends():
     assert f.counts["ils_glideslope"]["rejected"].get("inconsistent", 0) > 50
     nees = evaluation.pose_nees([o for o in outs if isinstance(o, SmoothedState)], nom.truth)
     assert len(nees) > 50 and np.mean(nees) < 8.0
+
+
+# --- the compiled kernels against their numpy formulation ------------------------------------
+def _skew(v):
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def _propagate_numpy(P, R, p, v, bg_n, bi_l, f, w, g, dt, q_rate, gnss_var, ils_var, active,
+                     tau_g, tau_l):
+    """The EKF's propagation as it was written in numpy (module docstring, Propagation)."""
+    from datasets.frames import so3_exp
+
+    A = np.zeros((15, 15))
+    A[0:3, 0:3] = -_skew(w)
+    A[0:3, 12:15] = -np.eye(3)
+    A[3:6, 3:6] = A[0:3, 0:3]
+    A[3:6, 6:9] = R.T
+    A[6:9, 0:3] = -R @ _skew(f)
+    A[6:9, 9:12] = -R
+    Ad = A * dt
+    Phi = np.eye(21)
+    Phi[:15, :15] += Ad + 0.5 * (Ad @ Ad)
+    phi_g, phi_l = np.exp(-dt / tau_g), np.exp(-dt / tau_l)
+    Phi[16:19, 16:19] = np.eye(3) * phi_g
+    Phi[19:21, 19:21] = np.eye(2) * phi_l
+    q = np.zeros(21)
+    q[:16] = q_rate * dt
+    if active:
+        q[16:19] = gnss_var * (1.0 - phi_g ** 2)
+    q[19:21] = ils_var * (1.0 - phi_l ** 2)
+    P = Phi @ P @ Phi.T + np.diag(q)
+    P = 0.5 * (P + P.T)
+    a = R @ f + g
+    return (P, R @ so3_exp(w * dt), p + v * dt + 0.5 * a * dt * dt, v + a * dt, bg_n * phi_g,
+            bi_l * phi_l)
+
+
+def _random_spd(rng, n):
+    M = rng.normal(size=(n, n))
+    return M @ M.T / n + np.eye(n) * 1e-3
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_propagation_kernel_matches_its_numpy_formulation(seed):
+    from datasets.frames import so3_exp
+    from fusion.ekf import _propagate_nb
+
+    rng = np.random.default_rng(seed)
+    P = _random_spd(rng, 21)
+    R = so3_exp(rng.normal(size=3))
+    p, v, bg_n, bi_l = rng.normal(size=3) * 100, rng.normal(size=3) * 30, rng.normal(size=3), \
+        rng.normal(size=2) * 0.01
+    f, g = rng.normal(size=3) * 5, np.array([0.0, 0.0, 9.81])
+    w = rng.normal(size=3) * (1e-7 if seed == 0 else 0.5)  # seed 0: the small-angle series
+    dt = [0.005, 0.02, 0.1, 1e-4, 0.0204, 0.3][seed]
+    q_rate, gnss_var, ils_var = rng.uniform(0, 1e-3, 16), rng.uniform(0, 4, 3), \
+        rng.uniform(0, 1e-4, 2)
+    active = seed % 2 == 0
+    ref = _propagate_numpy(P, R, p, v, bg_n, bi_l, f, w, g, dt, q_rate, gnss_var, ils_var,
+                           active, 120.0, 30.0)
+    got = [P.copy(), R.copy(), p.copy(), v.copy(), bg_n.copy(), bi_l.copy()]
+    _propagate_nb(*got, f, w, g, dt, q_rate, gnss_var, ils_var, active, 120.0, 30.0)
+    for name, a, b in zip(("P", "R", "p", "v", "b_gnss", "b_ils"), got, ref):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-13 * max(1.0, np.abs(b).max()),
+                                   err_msg=name)
+    np.testing.assert_array_equal(got[0], got[0].T)  # symmetric exactly
+
+
+def test_propagation_kernel_closed_forms():
+    """No rotation: the strapdown is exact for a constant specific force; no noise and zero P
+    stay zero; a constant rate turns R by Exp(w T) over any split of T."""
+    from datasets.frames import so3_exp
+    from fusion.ekf import _propagate_nb
+
+    R0 = so3_exp(np.array([0.1, -0.2, 0.3]))
+    f, g = np.array([0.5, -0.2, -9.0]), np.array([0.0, 0.0, 9.8])
+    P, R, p, v = np.zeros((21, 21)), R0.copy(), np.array([1.0, 2.0, 3.0]), np.array([50.0, 1.0, -2.0])
+    b3, b2 = np.zeros(3), np.zeros(2)
+    T, n = 2.0, 40
+    for _ in range(n):
+        _propagate_nb(P, R, p, v, b3, b2, f, np.zeros(3), g, T / n, np.zeros(16), np.zeros(3),
+                      np.zeros(2), True, 120.0, 30.0)
+    a = R0 @ f + g
+    np.testing.assert_allclose(p, [1.0, 2.0, 3.0] + np.array([50.0, 1.0, -2.0]) * T + 0.5 * a * T * T,
+                               rtol=1e-13)
+    np.testing.assert_allclose(v, np.array([50.0, 1.0, -2.0]) + a * T, rtol=1e-13)
+    assert not np.any(P)
+    np.testing.assert_allclose(R, R0, atol=1e-15)
+    w = np.array([0.3, -0.1, 0.2])
+    R = R0.copy()
+    for dt in (0.1, 0.25, 0.15, 0.5):
+        _propagate_nb(P, R, p, v, b3, b2, f, w, g, dt, np.zeros(16), np.zeros(3), np.zeros(2),
+                      True, 120.0, 30.0)
+    np.testing.assert_allclose(R, R0 @ so3_exp(w * 1.0), atol=1e-14)
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-15)
+
+
+def _update_numpy(P, H, Rm, S, y, R):
+    """The EKF's Joseph-form update and error-state reset as written in numpy."""
+    from datasets.frames import so3_exp
+
+    K = np.linalg.solve(S, H @ P).T
+    dx = K @ y
+    I_KH = np.eye(21) - K @ H
+    P = I_KH @ P @ I_KH.T + K @ Rm @ K.T
+    P = 0.5 * (P + P.T)
+    G = np.eye(21)
+    G[0:3, 0:3] = np.eye(3) - 0.5 * _skew(dx[0:3])
+    G[3:6, 3:6] = so3_exp(-dx[0:3])
+    return G @ P @ G.T, R @ so3_exp(dx[0:3]), dx, R @ dx[3:6]
+
+
+@pytest.mark.parametrize("k", [1, 2, 3, 6])
+def test_update_kernel_matches_its_numpy_formulation(k):
+    from datasets.frames import so3_exp
+    from fusion.ekf import _update_nb
+
+    rng = np.random.default_rng(k)
+    P, R = _random_spd(rng, 21), so3_exp(rng.normal(size=3))
+    H = rng.normal(size=(k, 21))
+    Rm = _random_spd(rng, k)
+    S = H @ P @ H.T + Rm
+    S = 0.5 * (S + S.T)
+    y = rng.normal(size=k)
+    P_ref, R_ref, dx_ref, dp_ref = _update_numpy(P, H, Rm, S, y, R)
+    P_got, R_got = P.copy(), R.copy()
+    dx, dp = _update_nb(P_got, H, Rm, S, y, R_got)
+    for name, a, b in (("P", P_got, P_ref), ("R", R_got, R_ref), ("dx", dx, dx_ref),
+                       ("dp", dp, dp_ref)):
+        np.testing.assert_allclose(a, b, rtol=1e-11, atol=1e-12 * np.abs(b).max(), err_msg=name)
+    # the update reduces the variance along the measured direction
+    assert np.all(np.linalg.eigvalsh(P_got) > 0)
+
+
+def test_quaternion_of_the_state_matches_scipy_in_every_branch():
+    from datasets.frames import quat_wxyz_from_R, so3_exp
+    from fusion.ekf import _quat_wxyz
+
+    rng = np.random.default_rng(3)
+    rotations = [so3_exp(rng.normal(size=3) * s) for s in (1e-9, 0.3, 1.0, 3.0) for _ in range(25)]
+    # near pi about each axis: the trace is smallest and each diagonal element wins once
+    rotations += [so3_exp(np.pi * 0.999 * e) for e in np.eye(3)] + [np.eye(3),
+                                                                    so3_exp([0, 0, np.pi])]
+    for R in rotations:
+        q = _quat_wxyz(R)
+        np.testing.assert_allclose(q, quat_wxyz_from_R(R), atol=2e-15)
+        assert q[0] >= 0.0 and abs(np.linalg.norm(q) - 1.0) < 1e-15
+        np.testing.assert_allclose(R_from_quat_wxyz(q), R, atol=1e-14)  # round trip
+
+
+def test_state_arrays_become_float_and_bad_shapes_are_refused():
+    x = EkfState(0, np.eye(3).astype(int), [1, 2, 3], [0, 0, 0], np.zeros(3), np.zeros(3), 0.0,
+                 np.eye(16))
+    assert x.p_BinN_m.dtype == np.float64 and x.R_BtoN.dtype == np.float64
+    assert x.P.shape == (21, 21) and x.P.flags.c_contiguous
+    c = x.copy()
+    c.p_BinN_m[0] = 5.0
+    assert x.p_BinN_m[0] == 1.0  # a copy owns its arrays
+    with pytest.raises(ValueError, match="p_BinN_m must have shape"):
+        EkfState(0, np.eye(3), np.zeros(2), np.zeros(3), np.zeros(3), np.zeros(3), 0.0, np.eye(21))
+    with pytest.raises(ValueError, match="finite"):
+        EkfState(0, np.eye(3), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3), 0.0,
+                 np.full((21, 21), np.nan))
+
+
+def test_innovation_kernel_matches_numpy_and_refuses_singular_or_non_finite_covariances():
+    from fusion.ekf import _innovation_nb
+
+    rng = np.random.default_rng(7)
+    P = _random_spd(rng, 21)
+    for k in (1, 2, 3, 6):
+        H, Rm, y = rng.normal(size=(k, 21)), _random_spd(rng, k), rng.normal(size=k)
+        S_ref = H @ P @ H.T + Rm
+        S_ref = 0.5 * (S_ref + S_ref.T)
+        S, nis, regular = _innovation_nb(P, H, Rm, y)
+        assert regular
+        np.testing.assert_allclose(S, S_ref, rtol=1e-13)
+        assert nis == pytest.approx(float(y @ np.linalg.solve(S_ref, y)), rel=1e-11)
+    H = np.zeros((2, 21))  # S = R = 0: singular, as numpy's solve raises for it
+    with pytest.raises(np.linalg.LinAlgError):
+        np.linalg.solve(np.zeros((2, 2)), np.ones(2))
+    assert _innovation_nb(P, H, np.zeros((2, 2)), np.ones(2))[1:] == (pytest.approx(np.nan,
+                                                                                   nan_ok=True), False)
+    H[0, 0] = np.nan  # not finite: a NaN NIS (which no gate passes), not a refusal
+    S, nis, regular = _innovation_nb(P, H, np.eye(2), np.ones(2))
+    assert regular and np.isnan(nis) and not nis <= 1.0

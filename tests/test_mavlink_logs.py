@@ -448,3 +448,24 @@ def test_many_definitions_and_empty_types_read_in_linear_time(tmp_path):
     assert [m.V for m in got if m.get_type() == "GOOD"] == list(range(3000))
     assert sum(m.get_type() == "NONE" and m == () for m in got) == 3000
     assert not sc.skipped and not sc.bad_formats and sc.tail is None
+
+
+def test_decoder_field_lookup_matches_getattr_for_every_message_kind():
+    """``_field`` (which skips the AttributeError of a missing column for our parser's messages)
+    gives what ``getattr(msg, name, default)`` gives, for our messages and for any other object."""
+    from types import SimpleNamespace
+
+    from datasets.logs.dataflash import MessageFormat, _message_class
+    from datasets.logs.mavlink_log import _field
+
+    fmt = MessageFormat(0x81, "IMU", 3 + 4 + 4, "If", ("TimeMS", "GyrX"))
+    cls = _message_class(fmt, ("Q",))
+    msg = cls((1234, 0.5, (1.0, 0.0, 0.0, 0.0)))
+    assert cls._attr_names == {"TimeMS", "GyrX", "Q"}
+    for name, default in (("TimeMS", None), ("GyrX", 0), ("Q", None), ("TimeUS", None),
+                          ("I", 0), ("C", -1)):
+        assert _field(msg, name, default) == getattr(msg, name, default)
+    with pytest.raises(AttributeError):
+        msg.TimeUS  # a missing column still raises as pymavlink's DFMessage does
+    other = SimpleNamespace(TimeUS=7)  # pymavlink's messages: plain getattr
+    assert _field(other, "TimeUS") == 7 and _field(other, "I", 0) == 0

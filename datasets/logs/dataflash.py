@@ -13,7 +13,9 @@ for tlogs and the live link): speed and damage handling.
   the types the decoder maps become (tuple) objects, their values scaled a whole column at a
   time, and the attitude quaternions are computed per column
   (:meth:`~datasets.logs.mavlink_log.DataflashDecoder.batch_columns`). What is left of the
-  read is the decoder and the records themselves.
+  read is the decoder and the records themselves (2026-12-15: 0.49 s at load 5.6, the decoder
+  testing :attr:`DataflashMessage._attr_names` instead of raising for the columns a message
+  lacks; ``docs/fusion.md``, "The EKF baseline and the log read").
 * Damage: ``DFReader`` looped for ever on a FMT declaring fewer bytes than its header (in its
   constructor, too), raised out of its index pass on a FMT with an unknown format character or
   columns not matching its format (losing the whole file), and printed a line per damaged byte
@@ -216,6 +218,9 @@ class DataflashMessage(tuple):
     __slots__ = ()
     _name = ""
     _columns: tuple[str, ...] = ()
+    #: the names readable as attributes (columns and extras): a reader can test a name here
+    #: instead of paying for the AttributeError of a missing one
+    _attr_names: frozenset[str] = frozenset()
 
     def get_type(self) -> str:
         return self._name
@@ -232,11 +237,15 @@ class DataflashMessage(tuple):
 
 def _message_class(fmt: MessageFormat, extra: Sequence[str]) -> type:
     ns: dict[str, Any] = {"__slots__": (), "_name": fmt.name, "_columns": fmt.columns}
+    names = set()
     for i, col in enumerate(fmt.columns):  # a repeated name is the last column (as pymavlink)
         if col.isidentifier() and not col.startswith("_") and col not in _RESERVED:
             ns[col] = property(operator.itemgetter(i))
+            names.add(col)
     for j, name in enumerate(extra):
         ns[name] = property(operator.itemgetter(len(fmt.columns) + j))
+        names.add(name)
+    ns["_attr_names"] = frozenset(names)
     return type(f"DF_{fmt.name}", (DataflashMessage,), ns)
 
 

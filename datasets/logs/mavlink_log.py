@@ -114,8 +114,10 @@ class StreamStats:
 
     def add(self, t_ns: int) -> None:
         self.count += 1
-        self.first_t_ns = t_ns if self.first_t_ns is None else min(self.first_t_ns, t_ns)
-        self.last_t_ns = t_ns if self.last_t_ns is None else max(self.last_t_ns, t_ns)
+        if self.first_t_ns is None or t_ns < self.first_t_ns:
+            self.first_t_ns = t_ns
+        if self.last_t_ns is None or t_ns > self.last_t_ns:
+            self.last_t_ns = t_ns
 
     @property
     def rate_hz(self) -> float:
@@ -205,8 +207,29 @@ class _BootClock:
         return out
 
 
+def _stats(streams: dict[str, StreamStats], name: str) -> StreamStats:
+    """``streams[name]``, created empty if new (``setdefault`` would build one every call)."""
+    st = streams.get(name)
+    if st is None:
+        st = streams[name] = StreamStats()
+    return st
+
+
+def _field(msg: Any, name: str, default: Any = None) -> Any:
+    """``getattr(msg, name, default)``; for a message of :mod:`datasets.logs.dataflash`, a
+    column its type does not have gives ``default`` without the AttributeError (2015 logs have
+    no ``TimeUS`` and no ``I``: two exceptions per IMU message otherwise)."""
+    names = getattr(type(msg), "_attr_names", None)
+    if names is not None and name not in names:
+        return default
+    return getattr(msg, name, default)
+
+
 def _finite(*values: float) -> bool:
-    return all(isinstance(v, (int, float)) and math.isfinite(v) for v in values)
+    for v in values:  # a loop, not all() of a generator: ~150,000 values a log
+        if not (isinstance(v, (int, float)) and math.isfinite(v)):
+            return False
+    return True
 
 
 class MavlinkDecoder:
@@ -380,7 +403,7 @@ class MavlinkDecoder:
     def _stream(self, state: dict[str, Any], kind: str, mtype: str, t_ns: int) -> bool:
         """Count a message of ``mtype``; True if it is the stream chosen for record ``kind``."""
         rep: MavlinkLogReport = state["report"]
-        rep.streams.setdefault(mtype, StreamStats()).add(t_ns)
+        _stats(rep.streams, mtype).add(t_ns)
         chosen = rep.used.setdefault(kind, mtype)
         return chosen == mtype
 
@@ -394,10 +417,10 @@ class MavlinkDecoder:
             return []
         if not _finite(*f, *w):
             return self._reject(state, f"{mtype}: non-finite value")
-        if max(abs(v) for v in f) > MAX_ACCEL_MPS2 or max(abs(v) for v in w) > MAX_GYRO_RADPS:
+        f_max, w_max = max(map(abs, f)), max(map(abs, w))
+        if f_max > MAX_ACCEL_MPS2 or w_max > MAX_GYRO_RADPS:
             return self._reject(state, f"{mtype}: absurd magnitude")
-        if max(abs(v) for v in w) >= GYRO_FULL_SCALE_RADPS or max(
-                abs(v) for v in f) >= ACCEL_FULL_SCALE_MPS2:
+        if w_max >= GYRO_FULL_SCALE_RADPS or f_max >= ACCEL_FULL_SCALE_MPS2:
             state["saturated"] = state.get("saturated", 0) + 1
         return [ImuSample(t_ns, np.array(f, float), np.array(w, float))]
 
@@ -442,7 +465,7 @@ class MavlinkDecoder:
         """``q_of_rpy``: the quaternion of ``rpy_rad`` when the caller already has it (computed
         for a whole column, :meth:`DataflashDecoder.batch_columns`)."""
         rep: MavlinkLogReport = state["report"]
-        rep.streams.setdefault(mtype, StreamStats()).add(t_ns)
+        _stats(rep.streams, mtype).add(t_ns)
         rep.used.setdefault(f"AutopilotEstimate:{mtype}", mtype)
         if rpy_rad is not None:
             if not _finite(*rpy_rad):
@@ -733,7 +756,7 @@ class DataflashDecoder(MavlinkDecoder):
         clock: _BootClock = state["clock"]
         names = (field_,) if field_ else ("TimeUS", "TimeMS")
         for name in names:
-            value = getattr(msg, name, None)
+            value = _field(msg, name)
             if value is None:
                 continue
             if name == "TimeUS":
@@ -769,7 +792,7 @@ class DataflashDecoder(MavlinkDecoder):
 
     def _mappers(self) -> dict[str, Callable[[Any, dict[str, Any]], list[Record]]]:
         def primary(msg: Any) -> bool:
-            return int(getattr(msg, "I", 0) or 0) == 0
+            return int(_field(msg, "I", 0) or 0) == 0
 
         def rpy_rad(msg: Any) -> tuple[float, float, float]:
             return tuple(math.radians(a) for a in (msg.Roll, msg.Pitch, msg.Yaw))
@@ -782,7 +805,7 @@ class DataflashDecoder(MavlinkDecoder):
             name = mtype if first else f"{mtype}[{msg.I}]"
             t = self._time(msg, state, name, field_)
             if not first:
-                state["report"].streams.setdefault(name, StreamStats()).add(t)
+                _stats(state["report"].streams, name).add(t)
             return name, t, first
 
         def imu(msg: Any, state: dict[str, Any]) -> list[Record]:
@@ -839,7 +862,7 @@ class DataflashDecoder(MavlinkDecoder):
 
         def count_only(msg: Any, state: dict[str, Any]) -> list[Record]:
             name = msg.get_type()
-            state["report"].streams.setdefault(name, StreamStats()).add(self._time(msg, state, name))
+            _stats(state["report"].streams, name).add(self._time(msg, state, name))
             return []
 
         def cam(msg: Any, state: dict[str, Any]) -> list[Record]:
@@ -849,7 +872,7 @@ class DataflashDecoder(MavlinkDecoder):
 
         def ekf(msg: Any, state: dict[str, Any]) -> list[Record]:
             mtype = msg.get_type()
-            if int(getattr(msg, "C", 0) or 0) != 0:  # other EKF cores (lanes): not used
+            if int(_field(msg, "C", 0) or 0) != 0:  # other EKF cores (lanes): not used
                 return []
             t = self._time(msg, state, mtype)
             if state.get("origin") is None:
