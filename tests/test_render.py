@@ -137,6 +137,73 @@ def test_bar_edges_lie_on_the_projected_edges():
     assert checked == 3 * len(truth.corners_px)
 
 
+#: flat grass and a dark flat runway (they differ by ~80 grey levels), only the bars painted
+GRASS_EDGES = replace(BARS, tarmac_bgr=(0.05, 0.05, 0.05))
+
+
+def _edge_from_profile(profile: np.ndarray, inner: float, outer: float) -> float:
+    """Sub-pixel edge position (index units) in a profile that starts inside (level ``inner``)
+    and ends outside (``outer``): the coverage sum, exact for a straight edge whose partial
+    pixels lie inside the profile."""
+    cov = (profile - outer) / (inner - outer)
+    return -0.5 + float(cov.sum())
+
+
+@pytest.mark.parametrize("distance_m, height_m, lateral_m, roll_deg", [
+    (60.0, 19.0, 0.0, 0.0), (100.0, 21.0, 0.0, 0.0), (150.0, 24.0, 0.0, 0.0),
+    (90.0, 20.0, 4.0, 3.0), (130.0, 23.0, -3.0, -2.0),
+])
+def test_edges_against_the_grass_lie_on_the_projected_edges(distance_m, height_m, lateral_m,
+                                                            roll_deg):
+    """Septfonds has its bars at the runway start: grass lies right below their near edges and
+    along the runway sides. On flat grass and a dark flat runway (8-bit, no blur or noise), along
+    image columns across every bar's near edge (paint to grass) and along rows across both
+    runway sides (tarmac to grass) the edge measured from the coverage sum lies on the projected
+    edge: each within 0.06 px (the flat grass still varies by a grey level: ~0.04 px), mean
+    within 0.02 px (the renderer before the full-resolution
+    grass/tarmac band put the edge 0.1 px off, mixing tarmac into the grass below the bars)."""
+    R, p = look_at_bars(distance_m, height_m, lateral_m, roll_deg)
+    frame = Renderer(CAM, RUNWAY, GRASS_EDGES).render(R, p)
+    grey = cv2.cvtColor(frame.image, cv2.COLOR_BGR2GRAY).astype(float)
+    truth = frame.truth
+    assert truth.corners_visible.all()
+    errors = []
+    for nl, nr, fr, fl in truth.corners_px:
+        assert fl[1] < nl[1] - 8  # tall enough for a profile clear of the far edge
+        for frac in np.linspace(0.35, 0.65, 4):  # columns away from the slanted side edges
+            u = int(round(nl[0] + frac * (nr[0] - nl[0])))
+            v_true = nl[1] + (u - nl[0]) / (nr[0] - nl[0]) * (nr[1] - nl[1])
+            a, b = int(round(v_true)) - 2, int(round(v_true)) + 3  # a: paint, b: grass
+            col = grey[:, u]
+            assert col[a - 1] - col[b + 2] > 80  # paint against grass
+            errors.append(a + _edge_from_profile(col[a:b + 1], col[a - 1], col[b + 2]) - v_true)
+    # runway sides (no side line painted), rows between the bars' far edge and the horizon; the
+    # profile spans the pixels a slanted edge covers in part, plus one on each side
+    left, right, vp = truth.uv_key_px  # runway corners at the threshold, vanishing point
+    far_v = float(truth.corners_px[:, 2:, 1].max())
+    for v in np.linspace(far_v - 3, 0.5 * (far_v + vp[1]), 6).round().astype(int):
+        for corner, inner_dir in ((left, +1), (right, -1)):
+            slope = (vp[0] - corner[0]) / (vp[1] - corner[1])  # du / dv of the edge
+            u_true = corner[0] + (v - corner[1]) * slope
+            half = int(math.ceil(0.5 * (1.0 + abs(slope)) + 0.5)) + 1
+            row = grey[v]
+            uc = int(round(u_true))
+            lo, hi = uc - half, uc + half  # profile row[lo..hi]
+            out_level = lambda i: 0.5 * (row[i] + row[i + (1 if i > uc else -1)])
+            if inner_dir > 0:  # left side: grass | tarmac; read from the tarmac outwards
+                prof = row[lo:hi + 1][::-1]
+                errors.append(hi - _edge_from_profile(prof, row[hi + 1], out_level(lo - 1))
+                              - u_true)
+            else:
+                prof = row[lo:hi + 1]
+                errors.append(lo + _edge_from_profile(prof, row[lo - 1], out_level(hi + 1))
+                              - u_true)
+            assert abs(row[lo - 1] - row[hi + 1]) > 60  # grass against tarmac
+    errors = np.array(errors)
+    assert np.abs(errors).max() < 0.06, errors.round(3)
+    assert abs(errors.mean()) < 0.02, errors.round(3)
+
+
 def test_truth_against_the_camera_model():
     R, p = look_at_bars(300.0, 16.0, 3.0, 5.0)
     truth = Renderer(CAM, RUNWAY, FLAT).render(R, p, t_ns=123, frame_id=4).truth
@@ -185,6 +252,42 @@ def test_distortion_applied_matches_the_camera_model():
 # ------------------------------------------------------------------------------------------------
 # Anti-aliased rasteriser
 # ------------------------------------------------------------------------------------------------
+def test_exact_edge_coverage_matches_the_pixel_area_inside():
+    """``raster.polygon_coverage_at``: per pixel, the area of the pixel square inside a convex
+    polygon (either orientation): the coverages sum to the polygon's area (to 1e-3), and a pixel
+    that one edge crosses matches a 64 x 64 point sampling of it (within its 1/64 resolution)."""
+    from datasets.render.raster import analytic_coverage, polygon_coverage_at
+
+    rng = np.random.default_rng(3)
+    g = (np.arange(64) + 0.5) / 64 - 0.5
+    for k in range(12):
+        pts = rng.uniform(6.0, 26.0, (6, 2))
+        poly = cv2.convexHull(pts.astype(np.float32)).reshape(-1, 2).astype(np.float64)
+        poly = poly[::-1] if k % 2 else poly
+        e = np.roll(poly, -1, 0) - poly
+        area = 0.5 * abs(np.sum(e[:, 1] * poly[:, 0] - e[:, 0] * poly[:, 1]))
+        yy, xx = np.mgrid[0:32, 0:32]
+        cov = polygon_coverage_at(poly, xx, yy)
+        assert cov.sum() == pytest.approx(area, rel=1e-3)
+        box = analytic_coverage([poly], (32, 32))
+        assert box.values.sum() == pytest.approx(area, rel=1e-3)
+        # pixels crossed by exactly one edge (no other edge within 0.75 px): point sampling
+        nrm = np.stack([-e[:, 1], e[:, 0]], 1) / np.hypot(e[:, 0], e[:, 1])[:, None]
+        nrm *= np.sign(np.einsum("kl,kl->k", poly.mean(axis=0) - poly, nrm))[:, None]  # inward
+        centres = np.stack([xx, yy], -1).astype(float)
+        dist = np.einsum("ijkl,kl->ijk", centres[..., None, :] - poly, nrm)
+        one = (np.sum(np.abs(dist) < 0.75, axis=-1) == 1) & (cov > 0) & (cov < 1)
+        iy, ix = np.nonzero(one)
+        assert len(iy) > 8
+        gx, gy = np.meshgrid(g, g)
+        sx = ix[:, None] + gx.ravel()[None, :]
+        sy = iy[:, None] + gy.ravel()[None, :]
+        inside = np.ones(sx.shape, dtype=bool)
+        for (px, py), (nx, ny) in zip(poly, nrm):
+            inside &= (sx - px) * nx + (sy - py) * ny >= 0.0
+        assert np.abs(inside.mean(axis=1) - cov[iy, ix]).max() < 1.0 / 64 + 1e-9
+
+
 def test_coverage_is_an_unbiased_area_fraction():
     rng = np.random.default_rng(3)
     errs = []

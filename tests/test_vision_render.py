@@ -75,16 +75,19 @@ def test_side_lines_and_the_uncalibrated_method(setup, distance_m, lateral_m):
 
 
 @pytest.mark.parametrize("frame_id, p_CinR_m, q_CtoR_wxyz", [
-    # exact truth poses of septfonds-wide (seed 1) exposures at 1003, 918 and 836 m where the
+    # exact truth poses of septfonds-wide (seed 1) exposures at 942, 834 and 830 m where the
     # verification alone read bars 0, 1, 3, 4 as 1, 2, 4, 5 (or the mirror of it): corners
     # 8-9 px off with a reprojection rms of 0.2-0.6 px. At these ranges (bars 2-3 px) which
-    # bars get refined changes with sub-millimetre pose changes, so the poses are given in full.
-    (440, (0.7465141384397824, -67.95704391719282, -1002.5493367074608),
-     (0.9970137056517416, -0.06716306719883301, 0.03811491224881987, 0.00021589648489899268)),
-    (478, (0.6126620022716537, -63.95681925349473, -917.5830598627915),
-     (0.9967521962766993, -0.0772400138173171, 0.01944597172741676, -0.011869863800961927)),
-    (515, (-0.0822247941590589, -59.03827597491097, -836.3196765823569),
-     (0.9974899791299052, -0.05685923490909328, 0.04156469066884222, -0.007290091259873832))])
+    # bars get refined changes with sub-millimetre pose changes, so the poses are given in full
+    # (and change with the renderer and the detector: re-found by scanning the approach at
+    # 780-1060 m for frames the unchecked detector reads a bar off and the checked one right;
+    # 2026-12-15, with stage 5's reading order: 8 such frames, 1014-818 m).
+    (467, (0.875828468982498, -65.16708091282321, -942.2846355641605),
+     (0.996992857717655, -0.07206486050022372, 0.021172357127623324, -0.019069054374232144)),
+    (518, (0.018564176086953942, -58.71381276666261, -829.6878315438088),
+     (0.997243214860793, -0.05746538224198621, 0.04266509175406932, -0.019580352486852706)),
+    (516, (-0.04599881765092376, -58.92595503683529, -834.1161753008985),
+     (0.9974162077942343, -0.05712483720080287, 0.041965518739469604, -0.011685745208493283))])
 def test_far_wide_frames_are_read_on_the_right_bars(frame_id, p_CinR_m, q_CtoR_wxyz):
     """The reading check (stage 5c) puts the refined bars of a distant, partly refined marker
     on the bars they are; without it the same frames come out shifted by a whole bar."""

@@ -65,16 +65,23 @@ class DetectorOptions:
             candidates up to chains cut at the region's border, several times slower on
             textured ground).
         cov_residual_scale, cov_height_bias_px, cov_correlation_floor: the corrections of the
-            reported ``cov_pose`` (defaults 0.5, 0.04 px, 0.01; see
+            reported ``cov_pose`` (defaults 0.6, 0.01 px, 0.01; see
             :func:`vision.pose.consistent_pose_covariance` and docs/vision.md): the residual
-            variance factor, the bar-height bias, the correlation bound. The key-feature
-            covariance follows from the corrected ``cov_pose``.
+            variance factor, the bar-height bias (0.04 px before the renderer's edges were
+            exact; 0 turns it off), the correlation bound. The key-feature covariance follows
+            from the corrected ``cov_pose``.
         cov_narrow_bar_px: model floor across the side edges of narrow bars, added to the
             reported corner covariances (and so to ``cov_pose``) but not to the PnP weights:
-            ``(cov_narrow_bar_px / w)^2`` along the bar's near edge of ``w`` px (default 0.45:
-            0.18 px for a 2.5 px wide bar, 0.01 px for a 45 px one). The side edges of bars
+            ``(cov_narrow_bar_px / w)^2`` along the bar's near edge of ``w`` px (default 0.6:
+            0.24 px for a 2.5 px wide bar, 0.013 px for a 45 px one). The side edges of bars
             2-3 px wide are noisier than their line fits say (yaw / lateral errors ~2x the
             reported sigma on the wide camera beyond 600 m; docs/vision.md).
+        cov_corner_floor_px: isotropic model floor of every reported corner covariance, px, in
+            place of the refinement's ``RefineOptions.corner_sigma_floor_px`` (which stays the
+            floor of the PnP weights, so the estimate is unchanged; default 0.01: with the
+            renderer's exact edges the refinement's 0.04 px made ``cov_pose`` ~1.5x too large
+            within 200 m). The five defaults are calibrated over seeds and both cameras by
+            ``benchmarks/bench_vision_covariance.py`` (docs/vision.md, "Pose covariance").
         resolve_readings: check the chosen reading of a partly refined marker against every
             other reading of the same refined bars (the pattern moved by whole bars, e.g.
             septfonds bars 0, 1, 3, 4 read as 1, 2, 4, 5) by the contrast at every pattern
@@ -97,10 +104,11 @@ class DetectorOptions:
     min_altitude_m: float = 0.5
     match_attempts: int = 3
     clamp_region: bool = True
-    cov_residual_scale: float = 0.5
-    cov_height_bias_px: float = 0.04
+    cov_residual_scale: float = 0.6
+    cov_height_bias_px: float = 0.01
     cov_correlation_floor: float = 0.01
-    cov_narrow_bar_px: float = 0.45
+    cov_narrow_bar_px: float = 0.6
+    cov_corner_floor_px: float = 0.01
     resolve_readings: bool = True
     reading_contrast: float = 10.0
 
@@ -118,6 +126,9 @@ class DetectorOptions:
             raise ValueError("DetectorOptions.min_altitude_m must be finite")
         if not self.cov_narrow_bar_px >= 0.0:
             raise ValueError("DetectorOptions.cov_narrow_bar_px must be >= 0")
+        if not (np.isfinite(self.cov_corner_floor_px) and self.cov_corner_floor_px > 0.0):
+            raise ValueError("DetectorOptions.cov_corner_floor_px must be positive and finite, "
+                             f"got {self.cov_corner_floor_px}")
         if not np.isfinite(self.reading_contrast):
             raise ValueError("DetectorOptions.reading_contrast must be finite")
 
@@ -264,9 +275,9 @@ class MarkerDetector:
             return Detection.rejected(
                 f"no marker: implausible pose (camera at {np.round(fit.p_CinR_m, 1).tolist()} m "
                 "in R, below the runway or past the bars)", B, match.cost, len(quads))
-        # the reported corner covariances carry the narrow-bar floor (a model error common to a
-        # whole side edge, so it is not used as a PnP weight: the estimate stays the same)
-        cov_c_all = refined.cov_px2 + _narrow_bar_floor(refined.corners_px, o.cov_narrow_bar_px)
+        # the reported corner covariances carry the covariance model's floors (not used as PnP
+        # weights: the estimate stays the same)
+        cov_c_all = _model_corner_cov(refined.cov_px2, refined.corners_px, o)
         cov_uv_model = cov_c_all[ok].reshape(-1, 2, 2)
         cov_pose = consistent_pose_covariance(
             self._K, fit.R_CtoR, fit.p_CinR_m, P, uv, cov_uv_model, o.cov_residual_scale,
@@ -500,6 +511,17 @@ class MarkerDetector:
         sides = detect_side_lines(gray, self.camera, self.marker, H_RtoU,
                                   replace(self.options.side_lines, polarity=Polarity.ANY))
         return sum(int(s.found and s.rms_px < 0.5) for s in (sides.left, sides.right))
+
+
+def _model_corner_cov(cov_px2: np.ndarray, corners_px: np.ndarray,
+                      options: DetectorOptions) -> np.ndarray:
+    """(B, 4, 2, 2) reported corner covariances, px^2: the refinement's ``cov_px2`` (line fits
+    plus ``options.refine.corner_sigma_floor_px^2 I``) with that isotropic floor replaced by
+    ``options.cov_corner_floor_px^2 I``, plus the narrow-bar floor (a model error common to a
+    whole side edge) of :func:`_narrow_bar_floor`."""
+    d = options.cov_corner_floor_px**2 - options.refine.corner_sigma_floor_px**2
+    return (cov_px2 + d * np.eye(2)
+            + _narrow_bar_floor(corners_px, options.cov_narrow_bar_px))
 
 
 def _narrow_bar_floor(corners_px: np.ndarray, floor_px: float) -> np.ndarray:

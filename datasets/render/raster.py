@@ -161,3 +161,106 @@ def coverage(
         cv2.fillPoly(canvas, by_value[level], int(level), lineType=cv2.LINE_8, shift=_SHIFT)
     small = cv2.resize(canvas, (w, h), interpolation=cv2.INTER_AREA)
     return Coverage(x0, y0, small.astype(np.float32) * np.float32(1.0 / 255.0), S)
+
+
+def _half_plane_coverage(s: np.ndarray, nx: np.ndarray, ny: np.ndarray) -> np.ndarray:
+    """Exact area of the unit pixel square (centred at the pixel centre) on the inner side of a
+    straight edge: ``s`` the signed distance of the centre (positive inside), ``(nx, ny)`` the
+    edge's unit normal. The square's extent along the normal is the sum of two uniform
+    variables of widths ``|nx|`` and ``|ny|``, so the coverage is their (trapezoidal) CDF."""
+    A = np.maximum(np.abs(nx), np.abs(ny))
+    B = np.minimum(np.abs(nx), np.abs(ny))
+    t = s + 0.5 * (A + B)  # from the square's outermost corner, along the normal
+    Bs = np.maximum(B, 1e-9)
+    lo = t * t / (2.0 * A * Bs)
+    mid = (t - 0.5 * B) / A
+    r = A + B - t
+    hi = 1.0 - r * r / (2.0 * A * Bs)
+    out = np.where(t < B, lo, np.where(t <= A, mid, hi))
+    return np.clip(np.where(t <= 0.0, 0.0, np.where(t >= A + B, 1.0, out)), 0.0, 1.0)
+
+
+def polygon_coverage_at(poly: np.ndarray, x: np.ndarray, y: np.ndarray,
+                        samples: int = 8) -> np.ndarray:
+    """Area fraction of the unit pixels centred at ``(x, y)`` (pixel coordinates, centres at
+    integers) inside the convex polygon ``poly`` (K, 2), either orientation.
+
+    Exact (analytic) for a pixel crossed by one edge: the trapezoidal coverage of that edge's
+    half plane; a pixel crossed by two or more edges (a corner, a sliver thinner than a pixel) is
+    point-sampled on a ``samples x samples`` grid."""
+    P = np.asarray(poly, dtype=np.float64)
+    x, y = np.broadcast_arrays(np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64))
+    e = np.roll(P, -1, axis=0) - P
+    length = np.hypot(e[:, 0], e[:, 1])
+    keep = length > 1e-9
+    P, e, length = P[keep], e[keep], length[keep]
+    area2 = float(np.sum(e[:, 1] * P[:, 0] - e[:, 0] * P[:, 1]))
+    if len(P) < 3 or abs(area2) < 1e-12:
+        return np.zeros(x.shape)
+    sign = 1.0 if area2 > 0 else -1.0
+    nx = sign * -e[:, 1] / length  # inward normals
+    ny = sign * e[:, 0] / length
+    c = nx * P[:, 0] + ny * P[:, 1]
+    s = x[..., None] * nx + y[..., None] * ny - c  # (..., K) signed distance, + inside
+    reach = 0.5 * (np.abs(nx) + np.abs(ny))  # the square's half extent along each normal
+    inside = np.all(s >= reach, axis=-1)  # wholly inside every edge
+    edge = ~inside & ~np.any(s <= -reach, axis=-1)  # crossed by an edge (the rest: outside)
+    out = inside.astype(np.float64)
+    if not np.any(edge):
+        return out
+    s = s[edge]  # (M, K)
+    cov = (s >= reach).astype(np.float64)
+    cut = (s > -reach) & (s < reach)  # the trapezoid only where an edge crosses the pixel
+    cov[cut] = _half_plane_coverage(s[cut], np.broadcast_to(nx, s.shape)[cut],
+                                    np.broadcast_to(ny, s.shape)[cut])
+    val = np.prod(cov, axis=-1)
+    multi = np.sum(cut, axis=-1) >= 2
+    if np.any(multi):
+        g = (np.arange(samples) + 0.5) / samples - 0.5
+        gx, gy = np.meshgrid(g, g)
+        qx = x[edge][multi][:, None] + gx.ravel()[None, :]
+        qy = y[edge][multi][:, None] + gy.ravel()[None, :]
+        hit = np.all(qx[..., None] * nx + qy[..., None] * ny - c >= 0.0, axis=-1)
+        val[multi] = hit.mean(axis=-1)
+    out[edge] = val
+    return out
+
+
+def analytic_coverage(
+    polygons: list[np.ndarray],
+    shape_hw: tuple[int, int],
+    budget_px: int = 400_000,
+) -> Coverage | None:
+    """Coverage of convex polygons (no overlaps) like :func:`coverage`, but exact along the
+    edges (:func:`polygon_coverage_at`; supersampled only in pixels that two edges cross), so
+    an edge at any sub-pixel phase is placed right (the ``S x S`` sample grid of
+    :func:`coverage` rounds a straight edge's coverage to ``1 / S`` along a whole row or column
+    when the edge is level or upright). Evaluated over each polygon's bounding box; None when
+    nothing falls inside the image or when the boxes hold more than ``budget_px`` pixels (use
+    :func:`coverage` then)."""
+    h_img, w_img = shape_hw
+    boxes = []
+    for poly in polygons:
+        if poly is None or len(poly) < 3:
+            continue
+        P = np.asarray(poly, dtype=np.float64)
+        x0 = max(int(math.floor(P[:, 0].min() - 0.5)), 0)
+        y0 = max(int(math.floor(P[:, 1].min() - 0.5)), 0)
+        x1 = min(int(math.ceil(P[:, 0].max() + 0.5)) + 1, w_img)
+        y1 = min(int(math.ceil(P[:, 1].max() + 0.5)) + 1, h_img)
+        if x1 > x0 and y1 > y0:
+            boxes.append((P, x0, y0, x1, y1))
+    if not boxes or sum((x1 - x0) * (y1 - y0) for _, x0, y0, x1, y1 in boxes) > budget_px:
+        return None
+    X0 = min(b[1] for b in boxes)
+    Y0 = min(b[2] for b in boxes)
+    X1 = max(b[3] for b in boxes)
+    Y1 = max(b[4] for b in boxes)
+    values = np.zeros((Y1 - Y0, X1 - X0), dtype=np.float32)
+    for P, x0, y0, x1, y1 in boxes:
+        xx = np.arange(x0, x1, dtype=np.float64)[None, :]
+        yy = np.arange(y0, y1, dtype=np.float64)[:, None]
+        cov = polygon_coverage_at(P, xx, yy).astype(np.float32)
+        region = values[y0 - Y0:y1 - Y0, x0 - X0:x1 - X0]
+        np.maximum(region, cov, out=region)
+    return Coverage(X0, Y0, values, 0)

@@ -15,9 +15,14 @@ exposure and gain, per-pixel factors, are applied while composing, which ends in
      outline, repair patches and tyre marks as anti-aliased polygons; haze (transmission
      ``exp(-beta d)`` with ``d`` the distance to the ground point; towards the horizon ground
      and sky both tend to the airlight colour); times vignetting, exposure and gain; 8 bits;
-   * scaled up to full resolution, then every painted mark of ``Runway.painted_marks()`` as
-     anti-aliased polygons (``datasets.render.raster``), hazed by its distance, with paint
-     contrast and a ground-fixed wear texture.
+   * scaled up to full resolution; along the runway outline (the background pixels next to
+     its edge) grass and runway layer (tarmac and decals) are kept apart and mixed again at
+     full resolution with the outline's exact coverage, so that no background-resolution
+     grass/tarmac blend lies outside the edges (``_remix_band``);
+   * every painted mark of ``Runway.painted_marks()`` as anti-aliased polygons
+     (``datasets.render.raster``; the threshold bars with exact edge coverage), hazed by its
+     distance, with paint contrast and a ground-fixed wear texture; where the outline covers a
+     pixel in part, the paint covers the runway layer's share of it, not the grass.
 2. **Geometry of the lens and the shutter** in one ``cv2.remap``: radial distortion (the
    camera's k1, k2; maps cached per camera) and, optionally, rolling shutter (row ``v`` is
    exposed ``(v - (h - 1) / 2) * line_s`` after the centre; the image motion is the analytic
@@ -80,6 +85,9 @@ _TILED_MIN_PX = 512
 _GRASS_SCALE = 2
 #: coarse grid step for haze and sky colour, px of the background image
 _GRID_PX = 8
+#: the runway layer (and the grass/runway band) reach this many background pixels beyond the
+#: runway's bounding box
+_BAND_MARGIN = 2
 #: sky optical depth scale: a sky ray at elevation e crosses SKY_HAZE_M / sin(e) of haze, m
 SKY_HAZE_M = 600.0
 #: rotation tolerance of R_CtoR
@@ -88,6 +96,33 @@ _ROT_TOL = 1e-6
 _TYRE_BGR = (0.07, 0.07, 0.08)
 #: where tyre marks are, m after the bars (Z_R)
 TYRE_MARK_Z_M = (60.0, 450.0)
+
+
+@dataclass(frozen=True, eq=False)
+class _Band:
+    """The grass/runway boundary of one frame at background resolution: ``b1`` the background
+    pixels next to (or being) both a covered one and a not wholly covered one (the canvas pixels
+    inside them are re-mixed at full resolution), ``b2`` those within 1 of ``b1`` (every
+    bilinear source of those canvas pixels), and
+    at ``b2`` the pure grass and pure runway-layer (tarmac and decals) values, float32 (n, 3),
+    before haze, sky and gain."""
+
+    b1y: np.ndarray
+    b1x: np.ndarray
+    b2y: np.ndarray
+    b2x: np.ndarray
+    grass: np.ndarray
+    runway: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class _CanvasBand:
+    """The re-mixed canvas pixels: sorted linear indices ``lin`` (``y w + x``), the exact runway
+    coverage ``a`` and the composed runway-layer value ``runway`` (n, 3) DN under the paint."""
+
+    lin: np.ndarray
+    a: np.ndarray
+    runway: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -484,9 +519,9 @@ class Renderer:
 
         geo = self._geometry
         K_c = geo.K_canvas
-        img, trans_c = self._background(R, p, K_c)
+        img, trans_c, band = self._background(R, p, K_c)
         lap("background")
-        self._paint(img, trans_c, R, p, K_c)
+        self._paint(img, trans_c, R, p, K_c, band)
         lap("markings")
         flow_c = (lambda u, v: _flow_px_per_s(K_c, R, p, omega_C, v_C, u, v))
         img = self._lens_and_shutter(img, flow_c)
@@ -564,11 +599,14 @@ class Renderer:
         return gain, cv2.resize(padded, (bw, bh), interpolation=cv2.INTER_AREA)
 
     # --- stage 1: background ----------------------------------------------------------------
-    def _background(self, R: F64, p: F64, K_c: F64) -> tuple[np.ndarray, np.ndarray]:
-        """Sky, ground textures, runway, decals and haze at background resolution, scaled up.
+    def _background(self, R: F64, p: F64, K_c: F64,
+                    ) -> tuple[np.ndarray, np.ndarray, _CanvasBand | None]:
+        """Sky, ground textures, runway, decals and haze at background resolution, scaled up;
+        along the runway outline, grass and runway layer re-mixed at full resolution with the
+        outline's exact coverage (:meth:`_remix_band`).
 
-        Returns the canvas image (h, w, 3) uint8 DN and the haze transmission at background
-        resolution (bh, bw) float32 (or (1, 1) ones without haze).
+        Returns the canvas image (h, w, 3) uint8 DN, the haze transmission at background
+        resolution (bh, bw) float32 (or (1, 1) ones without haze) and the re-mixed band.
         """
         opts, geo, tex = self._options, self._geometry, self._textures
         b = opts.background_scale
@@ -621,9 +659,10 @@ class Renderer:
         t_bg = cv2.resize(t_ground.astype(np.float32), size, interpolation=cv2.INTER_LINEAR)
 
         img = None  # all sky: the sky's weight is 1 everywhere
+        band = None
         if any_ground:
             img = np.empty((bh, bw, 3), dtype=np.float32)  # all filled by _ground
-            self._ground(img, H_ground, G, sky, K_b, R, p)
+            band = self._ground(img, H_ground, G, sky, K_b, R, p)
         # compose: haze, sky and gain g (vignetting x exposure x gain) as a multiply-add and a
         # multiply that ends in 8 bits, with the sky's weight m (the anti-aliased horizon):
         #   ground (img t + air (1 - t)) g, sky sky_col g, out = ground (1 - m) + sky m,
@@ -645,6 +684,7 @@ class Renderer:
                 if len(mixed):
                     r = slice(int(mixed[0]), int(mixed[-1]) + 1)
                     q[r] += (q_sky[r] - q[r]) * sky[r][..., None]
+        P = None
         if any_ground:
             P = t_bg.copy() if beta > 0 else None
             if any_sky:
@@ -663,12 +703,71 @@ class Renderer:
         if b > 1:
             full = cv2.resize(img, (bw * b, bh * b), interpolation=cv2.INTER_LINEAR)
             img = full[: geo.height, : geo.width]
+        img = np.ascontiguousarray(img)
+        canvas_band = None
+        if band is not None and len(band.b1y):
+            canvas_band = self._remix_band(img, band, P, q, R, p, K_c, (bh, bw))
         t_out = t_bg if beta > 0 else np.ones((1, 1), dtype=np.float32)  # (1, 1): no haze
-        return np.ascontiguousarray(img), t_out
+        return img, t_out, canvas_band
+
+    def _remix_band(self, img: np.ndarray, band: _Band, P: np.ndarray | None,
+                    q: np.ndarray | None, R: F64, p: F64, K_c: F64,
+                    shape_b: tuple[int, int]) -> _CanvasBand | None:
+        """Re-mix grass and runway layer at full resolution along the runway outline, in place.
+
+        The background scaled up holds, within a background pixel of the outline, a blend of
+        grass and tarmac made at background resolution (its weight and extent depend on the
+        texture and the sub-pixel phase of the edge). There, every canvas pixel is set to
+        ``(1 - a) U(grass) + a U(runway)``: ``U`` the same bilinear scaling up of the two pure
+        layers (composed with haze, sky and gain), ``a`` the exact coverage of the outline
+        projected at full resolution (:func:`raster.polygon_coverage_at`)."""
+        geo, b = self._geometry, self._options.background_scale
+        bh, bw = shape_b
+        outline = _project_polygon(self._runway.outline_inR_m(), R, p, K_c,
+                                   (geo.width, geo.height))
+        if outline is None:
+            return None
+        iy, ix = band.b2y, band.b2x
+        gain = (self._gain_bg[iy, ix][:, None] if self._gain_bg is not None
+                else self._scale)
+        layers = []
+        for vals in (band.grass, band.runway):
+            c = vals * P[iy, ix][:, None] if P is not None else vals.copy()
+            if q is not None:
+                c += q[iy, ix]
+            c *= gain
+            L = np.empty((bh, bw, 3), dtype=np.float32)  # read only at the band's pixels
+            L[iy, ix] = c
+            layers.append(L)
+        d = np.arange(b)
+        fy = (band.b1y[:, None, None] * b + d[None, :, None]).repeat(b, axis=2).ravel()
+        fx = (band.b1x[:, None, None] * b + d[None, None, :]).repeat(b, axis=1).ravel()
+        ok = (fy < geo.height) & (fx < geo.width)
+        fy, fx = fy[ok], fx[ok]
+        # cv2.resize INTER_LINEAR by b: source (x + 0.5) / b - 0.5, clamped at the border
+        sy = (fy + 0.5) / b - 0.5
+        sx = (fx + 0.5) / b - 0.5
+        y0, x0 = np.floor(sy), np.floor(sx)
+        wy, wx = (sy - y0)[:, None], (sx - x0)[:, None]
+        y0, x0 = y0.astype(np.intp), x0.astype(np.intp)
+        ya, yb = np.clip(y0, 0, bh - 1), np.clip(y0 + 1, 0, bh - 1)
+        xa, xb = np.clip(x0, 0, bw - 1), np.clip(x0 + 1, 0, bw - 1)
+
+        def up(L: np.ndarray) -> np.ndarray:
+            return ((L[ya, xa] * (1.0 - wx) + L[ya, xb] * wx) * (1.0 - wy)
+                    + (L[yb, xa] * (1.0 - wx) + L[yb, xb] * wx) * wy)
+
+        grass, runway = up(layers[0]), up(layers[1])
+        a = raster.polygon_coverage_at(outline, fx, fy).astype(np.float32)
+        img[fy, fx] = np.clip(np.rint(grass + (runway - grass) * a[:, None]), 0, 255)
+        lin = fy * geo.width + fx
+        order = np.argsort(lin)
+        return _CanvasBand(lin[order], a[order], runway[order].astype(np.float32))
 
     def _ground(self, img: np.ndarray, H_ground: F64, G: F64, sky: np.ndarray, K_b: F64,
-                R: F64, p: F64) -> None:
-        """Grass everywhere, tarmac over the runway (anti-aliased outline), decals; in place."""
+                R: F64, p: F64) -> _Band | None:
+        """Grass everywhere, tarmac and decals over the runway (anti-aliased outline); in place.
+        Returns the grass/runway band (None without the runway in the canvas)."""
         tex, opts, rw = self._textures, self._options, self._runway
         bh, bw = img.shape[:2]
         detG = float(np.linalg.det(G))
@@ -716,7 +815,10 @@ class Renderer:
                     log2_fp = fp[ty:ty + th, tx:tx + tw]
                     if not float(log2_fp.min()) < visible_log2:
                         continue  # sky, or so far that the detail has averaged out
-                    if _fully_covered(rw_cov, tx, ty, tw, th):
+                    m = _BAND_MARGIN  # the band's pure grass layer reaches this far in
+                    if _fully_covered(rw_cov, max(tx - m, 0), max(ty - m, 0),
+                                      min(tx + tw + m, bw) - max(tx - m, 0),
+                                      min(ty + th + m, bh) - max(ty - m, 0)):
                         continue  # all tarmac: the runway replaces the grass
                     T = np.array([[1.0, 0.0, -tx], [0.0, 1.0, -ty], [0.0, 0.0, 1.0]])
                     mult = np.empty((th, tw, 3), dtype=np.float32)
@@ -724,25 +826,45 @@ class Renderer:
                                mult)
                     dst = img[ty:ty + th, tx:tx + tw]
                     cv2.multiply(dst, mult, dst=dst)
+        # The runway layer (tarmac, then decals) over the runway's bounding box plus a margin,
+        # and the grass/runway band: background pixels within 1 of the outline's edge. Its
+        # pure grass and pure runway values are kept so that _background can mix them again at
+        # full resolution with the exact coverage of the outline (a background-resolution mix
+        # scaled up would put a texture-dependent grass/tarmac blend just outside the edges).
+        if rw_cov is None:
+            return None
+        m = _BAND_MARGIN
+        ys, xs = rw_cov.slices
+        ey0, ey1 = max(ys.start - m, 0), min(ys.stop + m, bh)
+        ex0, ex1 = max(xs.start - m, 0), min(xs.stop + m, bw)
+        a_ext = np.zeros((ey1 - ey0, ex1 - ex0), dtype=np.float32)
+        a_ext[ys.start - ey0:ys.stop - ey0, xs.start - ex0:xs.stop - ex0] = rw_cov.values
+        k3 = np.ones((3, 3), dtype=np.uint8)
+        # b1: a pixel with a neighbour (or itself) covered and one not wholly covered (the
+        # supersampled coverage can read 0 or 1 in a pixel the edge crosses, its neighbour
+        # across the edge does not)
+        b1 = cv2.dilate((a_ext > 0.0).astype(np.uint8), k3) & cv2.dilate(
+            (a_ext < 1.0).astype(np.uint8), k3, borderType=cv2.BORDER_CONSTANT, borderValue=0)
+        b2 = cv2.dilate(b1, k3)
+        need = cv2.dilate((a_ext > 0.0).astype(np.uint8), np.ones((5, 5), dtype=np.uint8))
+        b1y, b1x = np.nonzero(b1)
+        b2y, b2x = np.nonzero(b2)
+        grass_vals = img[b2y + ey0, b2x + ex0]
+        layer = np.zeros((ey1 - ey0, ex1 - ex0, 3), dtype=np.float32)
         # texture -> ground: tarmac texel (i, j) at x = -half + s (i + 0.5), z = z_thr + s (j + 0.5)
         z_thr = rw.threshold_z_m
-        if rw_cov is not None:
-            ys, xs = rw_cov.slices
-            for ty in range(ys.start, ys.stop, _TILE_PX):
-                for tx in range(xs.start, xs.stop, _TILE_PX):
-                    th, tw = min(_TILE_PX, ys.stop - ty), min(_TILE_PX, xs.stop - tx)
-                    oy, ox = ty - ys.start, tx - xs.start
-                    a = rw_cov.values[oy:oy + th, ox:ox + tw]
-                    if float(a.max()) <= 0.0:
-                        continue
-                    log2_fp = fp[ty:ty + th, tx:tx + tw]
-                    T = np.array([[1.0, 0.0, -tx], [0.0, 1.0, -ty], [0.0, 0.0, 1.0]])
-                    dst = img[ty:ty + th, tx:tx + tw]
-                    tar = np.empty_like(dst)
-                    self._warp(tex.tarmac, TARMAC_TEXEL_M, log2_fp, T @ H_ground,
-                               (-half, z_thr), tar)
-                    cv2.blendLinear(dst, tar, 1.0 - a, a, dst=dst)  # / (1 + 1e-5)
-        # decals (repair patches, tyre marks), grouped by colour
+        tiles = []
+        for ty in range(ey0, ey1, _TILE_PX):
+            for tx in range(ex0, ex1, _TILE_PX):
+                th, tw = min(_TILE_PX, ey1 - ty), min(_TILE_PX, ex1 - tx)
+                oy, ox = ty - ey0, tx - ex0
+                if not need[oy:oy + th, ox:ox + tw].any():
+                    continue
+                tiles.append((oy, ox, th, tw))
+                T = np.array([[1.0, 0.0, -tx], [0.0, 1.0, -ty], [0.0, 0.0, 1.0]])
+                self._warp(tex.tarmac, TARMAC_TEXEL_M, fp[ty:ty + th, tx:tx + tw],
+                           T @ H_ground, (-half, z_thr), layer[oy:oy + th, ox:ox + tw])
+        # decals (repair patches, tyre marks) on the runway layer, grouped by colour
         groups: dict[tuple[float, ...], tuple[list, list]] = {}
         projected = _project_polygons([d[0] for d in self._decals], R, p, K_b, (bw, bh))
         for (poly, bgr, opacity), uv in zip(self._decals, projected):
@@ -752,10 +874,25 @@ class Renderer:
                 vals.append(opacity)
         for bgr, (polys, vals) in groups.items():
             cov = raster.coverage(polys, vals, (bh, bw), max_supersampling=4, budget_px=2_000_000)
-            if cov is not None:
-                region = img[cov.slices]
-                a = cov.values[..., None]
-                region += (np.array(bgr, dtype=np.float32) - region) * a
+            if cov is None:
+                continue
+            cy, cx = cov.slices
+            y0, y1 = max(cy.start, ey0), min(cy.stop, ey1)
+            x0, x1 = max(cx.start, ex0), min(cx.stop, ex1)
+            if y1 <= y0 or x1 <= x0:
+                continue
+            region = layer[y0 - ey0:y1 - ey0, x0 - ex0:x1 - ex0]
+            a = cov.values[y0 - cy.start:y1 - cy.start, x0 - cx.start:x1 - cx.start, None]
+            region += (np.array(bgr, dtype=np.float32) - region) * a
+        runway_vals = layer[b2y, b2x]
+        # the runway layer over the grass by the (background-resolution) coverage
+        for oy, ox, th, tw in tiles:
+            a = a_ext[oy:oy + th, ox:ox + tw]
+            if float(a.max()) <= 0.0:
+                continue
+            dst = img[ey0 + oy:ey0 + oy + th, ex0 + ox:ex0 + ox + tw]
+            cv2.blendLinear(dst, layer[oy:oy + th, ox:ox + tw], 1.0 - a, a, dst=dst)
+        return _Band(b1y + ey0, b1x + ex0, b2y + ey0, b2x + ex0, grass_vals, runway_vals)
 
     @staticmethod
     def _tile_log2_footprint(G: F64, detG: float, tx: int, ty: int, tw: int, th: int) -> np.ndarray:
@@ -873,8 +1010,14 @@ class Renderer:
                 block(bx, by, min(2 * _BLOCK_PX, w - bx), min(_BLOCK_PX, h - by))
 
     # --- stage 1b: markings -----------------------------------------------------------------
-    def _paint(self, img: np.ndarray, trans: np.ndarray, R: F64, p: F64, K_c: F64) -> None:
-        """Every painted mark, anti-aliased at full resolution, hazed, worn; in place."""
+    def _paint(self, img: np.ndarray, trans: np.ndarray, R: F64, p: F64, K_c: F64,
+               band: _CanvasBand | None = None) -> None:
+        """Every painted mark, anti-aliased at full resolution, hazed, worn; in place.
+
+        Paint lies on the runway: in a pixel that the runway outline covers only in part (a
+        side line's outer edge, bars at the runway start), the paint covers runway layer, not
+        the pixel's grass/tarmac mix, so there the paint replaces the runway layer's value
+        (``out = mix + alpha (paint - runway)``)."""
         opts, geo = self._options, self._geometry
         if opts.paint_contrast == 0.0:
             return
@@ -891,8 +1034,13 @@ class Renderer:
         G = np.linalg.inv(H_ground)
         detG = float(np.linalg.det(G))
         for group in (bars, others):
-            cov = raster.coverage(group, [1.0] * len(group), (geo.height, geo.width),
-                                  max_supersampling=opts.max_supersampling)
+            # the bars (what the marker detector measures) with exact edge coverage while their
+            # boxes are small, the rest (and bars filling the image) supersampled
+            cov = (raster.analytic_coverage(group, (geo.height, geo.width))
+                   if group is bars and group else None)
+            if cov is None:
+                cov = raster.coverage(group, [1.0] * len(group), (geo.height, geo.width),
+                                      max_supersampling=opts.max_supersampling)
             if cov is None:
                 continue
             ys, xs = cov.slices
@@ -930,7 +1078,15 @@ class Renderer:
             gain = (self._gain_canvas[gy, gx][:, None] if self._gain_canvas is not None
                     else self._scale)
             region = img[gy, gx].astype(np.float32)
-            region += (colour * gain - region) * a
+            under = region
+            if band is not None and len(band.lin):
+                lin = gy * geo.width + gx
+                pos = np.minimum(np.searchsorted(band.lin, lin), len(band.lin) - 1)
+                hit = np.flatnonzero((band.lin[pos] == lin) & (band.a[pos] < 1.0))
+                if len(hit):
+                    under = region.copy()
+                    under[hit] = band.runway[pos[hit]]
+            region += (colour * gain - under) * a
             img[gy, gx] = np.clip(np.rint(region), 0, 255).astype(np.uint8)
 
     # --- stage 2: lens and shutter ----------------------------------------------------------
