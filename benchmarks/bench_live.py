@@ -13,7 +13,10 @@ approach (``records_to_tlog``: HIGHRES_IMU 200 Hz, GPS_INPUT 5 Hz, SCALED_PRESSU
    last sample, and the slope over the second half), records dropped (drop-oldest, counted),
    the longest gap between two packets sent.
 3. **flood**: 10x with 20 % loss, 10 % duplicates, 10 % reordering and bursts for
-   ``RUNWAYNAV_LIVE_FLOOD_S`` seconds (default 30): the same figures.
+   ``RUNWAYNAV_LIVE_FLOOD_S`` seconds (default 30): the same figures. ``RUNWAYNAV_LIVE_FLOOD_SPEED``
+   (default 10) sets its rate: at 2x this machine keeps up (nothing too late), so the filter is
+   restarted only at the sender's reboots (one per pass) and lives as long as it would on a
+   healthy link (issue 8: a reboot missed let the filter's latency lists fill).
 
 Run: ``python -m benchmarks live`` (``RUNWAYNAV_LIVE_SOAK_S=600`` for the full soak).
 """
@@ -146,6 +149,7 @@ def _print(name: str, s: dict) -> None:
 def main() -> None:
     soak_s = float(os.environ.get("RUNWAYNAV_LIVE_SOAK_S", "60"))
     flood_s = float(os.environ.get("RUNWAYNAV_LIVE_FLOOD_S", "30"))
+    flood_speed = float(os.environ.get("RUNWAYNAV_LIVE_FLOOD_SPEED", "10"))
     load = os.getloadavg()
     print(f"benchmark live: loopback UDP, simulated approach tlog; load average at start "
           f"{load[0]:.1f} on {os.cpu_count()} CPUs")
@@ -159,10 +163,11 @@ def main() -> None:
                      ["--speed", "10", "--loop", "--duration-s", str(soak_s)], soak_s)
         _print(f"soak (10x rate, {soak_s:.0f} s, looped: a reboot per pass)", s)
         s = _session(tmp, "flood", tlog, ["--queue-size", "2000", "--output-timeout-s", "0.5"],
-                     ["--speed", "10", "--loop", "--duration-s", str(flood_s), "--loss", "0.2",
+                     ["--speed", f"{flood_speed:g}", "--loop", "--duration-s", str(flood_s), "--loss", "0.2",
                       "--duplicate", "0.1", "--reorder", "0.1", "--burst-every-s", "5",
                       "--burst-s", "1.0"], flood_s)
-        _print(f"flood (10x, 20 % loss, 10 % duplicates, 10 % reordered, bursts; {flood_s:.0f} s)", s)
+        _print(f"flood ({flood_speed:g}x, 20 % loss, 10 % duplicates, 10 % reordered, bursts; "
+               f"{flood_s:.0f} s)", s)
     print(f"  load average at the end {os.getloadavg()[0]:.1f}")
 
 

@@ -48,7 +48,7 @@ from pathlib import Path
 from typing import Any, Callable, Union
 
 from datasets.errors import ConfigError, DatasetError
-from datasets.logs.mavlink_log import TelemetryDecoder
+from datasets.logs.mavlink_log import MAX_TIME_EVENTS, TelemetryDecoder
 from datasets.records import Record
 
 #: a repeated packet is recognised among this many recent packets of the same sender
@@ -59,6 +59,9 @@ MAV_TYPE_GCS = 6
 UDP_RECEIVE_BUFFER = 4 * 1024 * 1024
 #: the decoder's report keeps this many of the latest clock events on a live link (bounded)
 _KEEP_TIME_EVENTS = 500
+#: the list is trimmed to :data:`_KEEP_TIME_EVENTS` this many events before the report's bound
+#: (``MAX_TIME_EVENTS``), beyond which it would only count them: a packet adds at most one
+_TIME_EVENT_ROOM = 8
 
 
 #: rejection kind (counted in bytes) of what a datagram held after its last whole packet
@@ -242,6 +245,7 @@ class MavlinkLink:
         self._recent: dict[tuple[int, int], deque[bytes]] = {}
         self._last_seq: dict[tuple[int, int], int] = {}
         self._n_time_events = 0
+        self._n_reboots_dropped = 0
         self._last_packet_ns: int | None = None
         self._silent = False
 
@@ -560,15 +564,27 @@ class MavlinkLink:
         if self._record_fh is not None:
             stamp = int(getattr(msg, "_timestamp", time.time()) * 1e6)
             self._record_fh.write(stamp.to_bytes(8, "big") + bytes(msg.get_msgbuf()))
+        report = self._decoder.report
+        events = report.time_events
+        # a reordering link adds a time event per late packet: keep the latest, and keep the
+        # list below the report's own bound (MAX_TIME_EVENTS), past which the report only
+        # counts new events, so that this packet's reboot is still seen in the list
+        if len(events) >= MAX_TIME_EVENTS - _TIME_EVENT_ROOM:
+            del events[:-_KEEP_TIME_EVENTS]
+            self._n_time_events = len(events)
         records = self._decoder.feed(msg)
-        events = self._decoder.report.time_events
         for ev in events[self._n_time_events:]:
             if ev.kind == "reboot":
                 st.reboots += 1
                 self._enqueue(now, LinkEvent("reboot", ev.detail, ev.t_ns))
-        if len(events) > 2 * _KEEP_TIME_EVENTS:  # a reordering link adds one per late packet
-            del events[:-_KEEP_TIME_EVENTS]
         self._n_time_events = len(events)
+        missed = report.time_events_dropped["reboot"] - self._n_reboots_dropped
+        if missed > 0:  # not kept by the report (cannot happen with the room above): still told
+            self._n_reboots_dropped += missed
+            st.reboots += missed
+            for _ in range(missed):
+                self._enqueue(now, LinkEvent("reboot", "sender clock stepped back (event not "
+                                             "kept by the report)", -1))
         for rec in records:
             self._enqueue(now, rec)
         st.records += len(records)

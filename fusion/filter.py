@@ -232,8 +232,13 @@ class NavigationFilter:
     """
 
     def __init__(self, options: FusionOptions, runway: Any, metadata: Mapping[str, str] | None = None,
-                 cameras: Mapping[str, Any] | None = None) -> None:
+                 cameras: Mapping[str, Any] | None = None, *,
+                 latency_history: int = LATENCY_HISTORY) -> None:
         from datasets.geodesy import normal_gravity_mps2
+
+        if isinstance(latency_history, bool) or not isinstance(latency_history, int) or \
+                latency_history < 1:
+            raise ValueError(f"latency_history must be an integer >= 1, got {latency_history!r}")
 
         self.options = options
         self.runway = runway
@@ -276,15 +281,17 @@ class NavigationFilter:
                                   "not estimated with key features")
         self.counts: dict[str, dict[str, Any]] = {}
         #: wall-clock milliseconds of the latest smoother updates and current-state outputs
-        #: (bounded: a replay of any length keeps the last :data:`LATENCY_HISTORY` of each)
-        self.update_ms: deque[float] = deque(maxlen=LATENCY_HISTORY)
-        self.output_ms: deque[float] = deque(maxlen=LATENCY_HISTORY)
+        #: (bounded: a replay of any length keeps the last ``latency_history`` of each, default
+        #: :data:`LATENCY_HISTORY`, 32 B a sample; a live session that keeps its own statistics
+        #: passes a small one)
+        self.update_ms: deque[float] = deque(maxlen=latency_history)
+        self.output_ms: deque[float] = deque(maxlen=latency_history)
         #: the updates' CPU time of this thread (what a loaded machine does not inflate; not
         #: kept for the outputs: the clock read costs ~2 us, a sixth of an output)
-        self.update_cpu_ms: deque[float] = deque(maxlen=LATENCY_HISTORY)
+        self.update_cpu_ms: deque[float] = deque(maxlen=latency_history)
         #: CPU time of the marginalisation step after each update (nodes leaving the window,
         #: their smoothed covariances), ms
-        self.marginalise_cpu_ms: deque[float] = deque(maxlen=LATENCY_HISTORY)
+        self.marginalise_cpu_ms: deque[float] = deque(maxlen=latency_history)
         self._gate_cache: dict[tuple[float, int], float] = {}
         # IMU-fault monitoring and the ILS beam checks (fusion.imu_monitor, fusion.factors.ils):
         # they outlive re-initialisations

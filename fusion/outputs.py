@@ -1,8 +1,9 @@
 """What :class:`fusion.filter.NavigationFilter` yields: estimates, aid statuses and events.
 
 One frozen dataclass per output kind (these are fusion outputs, not sensor records, so they do
-not live in ``datasets.records``). Each has ``payload()`` (a JSON-ready dict) and a JSON Schema
-(:func:`json_schema`) for the result MCAP written by ``runwaynav replay``.
+not live in ``datasets.records``). Each has ``payload()`` (a JSON-ready dict, :func:`jsonable`)
+and a JSON Schema (:func:`json_schema`) for the result MCAP, which :class:`ResultMcapWriter`
+writes for ``runwaynav replay``, ``live`` and ``analyze``.
 
 Covariances of a pose are in the tangent space of GTSAM's ``Pose3`` at the estimate:
 ``[rotation (rad), translation (m)]``, both in the body frame B, right perturbation.
@@ -10,7 +11,11 @@ Covariances of a pose are in the tangent space of GTSAM's ``Pose3`` at the estim
 from __future__ import annotations
 
 import enum
+import math
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, fields
+from itertools import chain
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -56,19 +61,42 @@ class Reason(str, enum.Enum):
     INCONSISTENT = "inconsistent"  #: the sensor's windowed innovation test failed (not white)
 
 
-def _jsonable(value: Any) -> Any:
+def jsonable(value: Any) -> Any:
+    """JSON-ready copy of ``value``: dicts (keys as ``str``), lists and tuples (as lists) and
+    numpy arrays, nested; numpy scalars as Python numbers, enums as their value; NaN and
+    infinities become ``None`` (JSON has neither). Anything else is returned as it is.
+
+    The one JSON helper of the outputs' ``payload()``, the result MCAP and the summaries of
+    ``runwaynav analyze``.
+    """
     if isinstance(value, np.ndarray):
-        return value.tolist()
+        out = value.tolist()
+        kind = value.dtype.kind
+        # the common case without a Python call per element: integers, or floats all finite
+        if kind in "biu" or (kind == "f" and all(map(math.isfinite, (
+                out if value.ndim == 1 else chain.from_iterable(out) if value.ndim == 2
+                else value.ravel().tolist())))):
+            return out
+        return jsonable(out)
+    if isinstance(value, dict):
+        return {str(k): jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [jsonable(v) for v in value]
     if isinstance(value, enum.Enum):
         return value.value
-    if isinstance(value, (np.floating, np.integer)):
-        return value.item()
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        v = float(value)
+        return v if math.isfinite(v) else None
     return value
 
 
 class _Output:
     def payload(self) -> dict[str, Any]:
-        return {f.name: _jsonable(getattr(self, f.name)) for f in fields(self)}  # type: ignore[arg-type]
+        return {f.name: jsonable(getattr(self, f.name)) for f in fields(self)}  # type: ignore[arg-type]
 
 
 @dataclass(frozen=True, eq=False)
@@ -182,33 +210,8 @@ def json_schema(cls: type) -> dict[str, Any]:
 # --------------------------------------------------------------------------------------------
 # Integrity monitoring (fusion.integrity): appended, the classes above are unchanged
 # --------------------------------------------------------------------------------------------
-def _json_deep(value: Any) -> Any:
-    """JSON-ready copy of nested dicts / sequences / arrays; NaN and inf become ``None``."""
-    if isinstance(value, dict):
-        return {str(k): _json_deep(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_json_deep(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return _json_deep(value.tolist())
-    if isinstance(value, enum.Enum):
-        return value.value
-    if isinstance(value, (bool, np.bool_)):
-        return bool(value)
-    if isinstance(value, (int, np.integer)):
-        return int(value)
-    if isinstance(value, (float, np.floating)):
-        v = float(value)
-        return v if np.isfinite(v) else None
-    return value
-
-
-class _DeepOutput:
-    def payload(self) -> dict[str, Any]:
-        return {f.name: _json_deep(getattr(self, f.name)) for f in fields(self)}  # type: ignore[arg-type]
-
-
 @dataclass(frozen=True, eq=False)
-class IntegrityStatus(_DeepOutput):
+class IntegrityStatus(_Output):
     """Integrity of the published solution at one decision epoch (``fusion.integrity``).
 
     Axes of the runway frame R: ``lateral`` (X_R), ``longitudinal`` (Z_R), ``vertical``
@@ -251,7 +254,7 @@ class IntegrityStatus(_DeepOutput):
 
 
 @dataclass(frozen=True, eq=False)
-class IntegrityEvent(_DeepOutput):
+class IntegrityEvent(_Output):
     """A decision of the integrity monitor, with the numbers behind it.
 
     Attributes:
@@ -289,3 +292,113 @@ def integrity_json_schema(cls: type) -> dict[str, Any]:
     props = {f.name: types[str(f.type)] for f in fields(cls)}
     return {"type": "object", "title": f"runwaynav.{cls.__name__}", "properties": props,
             "required": [f.name for f in fields(cls)]}
+
+
+# --------------------------------------------------------------------------------------------
+# The result MCAP (runwaynav replay, live and analyze)
+# --------------------------------------------------------------------------------------------
+#: channel of each output kind in the result MCAP (an AidStatus: ``/fusion/aid/<sensor>``)
+RESULT_TOPICS: dict[type, str] = {
+    StateEstimate: "/fusion/state", SmoothedState: "/fusion/smoothed",
+    AidStatus: "/fusion/aid", FilterEvent: "/fusion/events",
+    IntegrityStatus: "/integrity/status", IntegrityEvent: "/integrity/events",
+}
+#: suffix of the ``foxglove.PoseInFrame`` view of a state channel
+POSE_VIEW_SUFFIX = "/pose"
+
+
+class ResultMcapWriter:
+    """The result MCAP of ``runwaynav replay``, ``live`` and ``analyze``, written output by
+    output (:meth:`write`), each on its JSON channel (:data:`RESULT_TOPICS`, schema
+    ``runwaynav.<class>`` from :func:`json_schema`, :func:`integrity_json_schema` for the
+    integrity outputs):
+
+    * :class:`StateEstimate` on ``/fusion/state`` and :class:`SmoothedState` on
+      ``/fusion/smoothed``, each with a ``foxglove.PoseInFrame`` view (frame ``ned``) on the
+      topic + ``/pose``;
+    * :class:`AidStatus` on ``/fusion/aid/<sensor>`` (log time: its arrival, publish time: its
+      capture time);
+    * :class:`FilterEvent` on ``/fusion/events``, :class:`IntegrityStatus` on
+      ``/integrity/status``, :class:`IntegrityEvent` on ``/integrity/events``.
+
+    Log times are the output's ``t_ns`` (negative ones written as 0). Anything else given to
+    :meth:`write` is not written and is counted in ``skipped`` (type name -> count). Use as a
+    context manager, or call :meth:`close`.
+    """
+
+    def __init__(self, path: str | Path, metadata: Mapping[str, str]) -> None:
+        from datasets.logs import McapLogWriter
+
+        self._schemas: dict[type, dict[str, Any]] = {
+            cls: (integrity_json_schema(cls) if cls in (IntegrityStatus, IntegrityEvent)
+                  else json_schema(cls)) for cls in RESULT_TOPICS}
+        self.skipped: dict[str, int] = {}
+        self._w = McapLogWriter(path, metadata=dict(metadata))
+
+    def write(self, output: Any) -> None:
+        """Write one output of the filter (or of the integrity monitor) on its channel."""
+        cls = type(output)
+        topic = RESULT_TOPICS.get(cls)
+        if topic is None:
+            self.skipped[cls.__name__] = self.skipped.get(cls.__name__, 0) + 1
+            return
+        t_ns = int(max(output.t_ns, 0))
+        name = f"runwaynav.{cls.__name__}"
+        if cls is AidStatus:
+            self._w.write_json(f"{topic}/{output.sensor}", name, self._schemas[cls],
+                               output.payload(), int(max(output.arrival_t_ns, 0)), t_ns)
+            return
+        self._w.write_json(topic, name, self._schemas[cls], output.payload(), t_ns)
+        if cls is StateEstimate or cls is SmoothedState:
+            self.write_pose(topic + POSE_VIEW_SUFFIX, t_ns, output.p_BinN_m, output.q_BtoN_wxyz)
+
+    def write_pose(self, topic: str, t_ns: int, p_inN_m: Sequence[float],
+                   q_toN_wxyz: Sequence[float] | None = None) -> None:
+        """A ``foxglove.PoseInFrame`` (frame ``ned``) at ``t_ns``; without ``q_toN_wxyz`` the
+        orientation is the identity (a track of positions only)."""
+        from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
+
+        msg = PoseInFrame(frame_id="ned")
+        msg.timestamp.seconds, msg.timestamp.nanos = t_ns // 1_000_000_000, t_ns % 1_000_000_000
+        msg.pose.position.x, msg.pose.position.y, msg.pose.position.z = (float(v) for v in p_inN_m)
+        if q_toN_wxyz is None:
+            msg.pose.orientation.w = 1.0
+        else:
+            qw, qx, qy, qz = (float(v) for v in q_toN_wxyz)
+            msg.pose.orientation.w, msg.pose.orientation.x = qw, qx
+            msg.pose.orientation.y, msg.pose.orientation.z = qy, qz
+        self._w.write_foxglove(topic, msg, t_ns)
+
+    def write_positions(self, topic: str, t_s: Iterable[float],
+                        p_inN_m: Iterable[Sequence[float]]) -> None:
+        """A track beside ours (e.g. the autopilot's): positions at times ``t_s`` (s), as
+        :meth:`write_pose` views with the identity orientation."""
+        for t_k, p_k in zip(t_s, p_inN_m):
+            self.write_pose(topic, int(max(round(float(t_k) * 1e9), 0)), p_k)
+
+    def write_json(self, topic: str, schema_name: str, schema: Mapping[str, Any],
+                   payload: Mapping[str, Any], t_ns: int) -> None:
+        """Any other JSON message (e.g. ``runwaynav live``'s session summary)."""
+        self._w.write_json(topic, schema_name, schema, payload, max(int(t_ns), 0))
+
+    def close(self) -> None:
+        """Finish the file. Idempotent."""
+        self._w.close()
+
+    def __enter__(self) -> "ResultMcapWriter":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def write_result_mcap(path: str | Path, outputs: Iterable[Any], metadata: Mapping[str, str],
+                      positions: Mapping[str, tuple[Any, Any]] | None = None) -> None:
+    """The result MCAP of a whole run (:class:`ResultMcapWriter`): ``outputs`` in order, then
+    ``positions``: extra tracks to show beside ours in Foxglove, topic -> ``(t_s (n,),
+    p_inN_m (n, 3))`` (:meth:`ResultMcapWriter.write_positions`)."""
+    with ResultMcapWriter(path, metadata) as w:
+        for o in outputs:
+            w.write(o)
+        for topic, (t_s, p_inN_m) in (positions or {}).items():
+            w.write_positions(topic, t_s, p_inN_m)

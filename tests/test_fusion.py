@@ -832,3 +832,21 @@ def test_stacked_linearization_needs_every_term_linearised():
     short = PredictedTerm(*keys, off, None, np.zeros(1), noise, lin=(np.array([0.2]), jac[:3]))
     with pytest.raises(ValueError, match="3 Jacobians for 4 keys"):
         stacked_linearization([short])
+
+
+def test_the_latency_history_is_bounded_by_its_argument(noiseless):
+    """``latency_history``: the filter's latency lists keep that many samples (a live session,
+    which keeps its own statistics, passes a small one); bad values are refused."""
+    res, f_default, _ = noiseless
+    sc = res.scenario
+    f = NavigationFilter(FusionOptions(), sc.runway, res.metadata,
+                         {c.camera.name: c.camera for c in sc.cameras}, latency_history=7)
+    for r in res.records[:4000]:
+        f.push(r)
+    for name in ("update_ms", "output_ms", "update_cpu_ms", "marginalise_cpu_ms"):
+        values = getattr(f, name)
+        assert values.maxlen == 7 and len(values) == 7, name
+        assert len(getattr(f_default, name)) > 7, name  # the default keeps more
+    for bad in (0, -1, 2.5, True, "10"):
+        with pytest.raises(ValueError, match="latency_history"):
+            NavigationFilter(FusionOptions(), sc.runway, res.metadata, latency_history=bad)

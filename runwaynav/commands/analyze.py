@@ -328,7 +328,7 @@ def run(args: argparse.Namespace) -> int:
     from datasets.logs.mavlink_log import MIN_IMU_RATE_HZ
     from datasets.records import ImuSample
     from fusion.options import FusionOptions, load_fusion_options
-    from fusion.outputs import FilterEvent
+    from fusion.outputs import FilterEvent, jsonable
     from runwaynav import report
     from runwaynav.commands import replay
     from runwaynav.rig import rig_for_log
@@ -496,7 +496,7 @@ def run(args: argparse.Namespace) -> int:
             **metadata, "generator": "runwaynav analyze", "source_log": str(args.log),
             **({"faults": str(args.faults)} if args.faults else {})}, shown)
         summary["result_mcap"] = str(out_dir / "result.mcap")
-    (out_dir / "summary.json").write_text(json.dumps(_jsonable(summary), indent=2) + "\n")
+    (out_dir / "summary.json").write_text(json.dumps(jsonable(summary), indent=2) + "\n")
     report.write_report(out_dir / "report.html", analysis)
     _print(summary, out_dir)
     return 0
@@ -520,12 +520,13 @@ def _base_summary(args, log, warnings: list[str], notes: list[str]) -> dict[str,
 
 def _streams_only(args, log, warnings: list[str], notes: list[str], out_dir: Path) -> int:
     """The report of a log that gives no position: its streams and warnings."""
+    from fusion.outputs import jsonable
     from runwaynav import report
 
     summary = _base_summary(args, log, warnings, notes)
     summary["rig"] = "none: nothing anchors a local frame"
     out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "summary.json").write_text(json.dumps(_jsonable(summary), indent=2) + "\n")
+    (out_dir / "summary.json").write_text(json.dumps(jsonable(summary), indent=2) + "\n")
     report.write_report(out_dir / "report.html", Analysis(summary))
     _print(summary, out_dir)
     return 0
@@ -549,18 +550,6 @@ def _streams(report: Any) -> dict[str, Any]:
     return {name: {"count": s.count, "rate_hz": round(s.rate_hz, 2),
                    "used": name in report.used.values()}
             for name, s in sorted(report.streams.items())}
-
-
-def _jsonable(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, (np.floating, np.integer)):
-        value = value.item()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
 
 
 def _print(summary: Mapping[str, Any], out_dir: Path) -> None:

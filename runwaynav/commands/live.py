@@ -51,6 +51,9 @@ from typing import Any
 
 #: records kept while waiting for the local frame (older ones are dropped, counted)
 PRE_ANCHOR_RECORDS = 20_000
+#: latency samples the filter keeps per list in a live session (32 B each; replay's default is
+#: fusion.filter.LATENCY_HISTORY, 100 000)
+LIVE_LATENCY_HISTORY = 1000
 #: outputs kept back from the result MCAP while packets are waiting (then written at once)
 MAX_UNWRITTEN = 500
 #: once behind by more than --max-age-s, drop down to records younger than max age / this
@@ -522,58 +525,6 @@ def _signing_key(path: str | None) -> bytes | None:
     raise ConfigError(path, "signing key", f"must hold 32 raw bytes or 64 hex digits, got {len(raw)} bytes")
 
 
-class _Writer:
-    """The result MCAP, written as outputs come (same topics as ``runwaynav replay``)."""
-
-    def __init__(self, path: str, metadata: dict[str, str]) -> None:
-        from datasets.logs import McapLogWriter
-        from fusion.outputs import AidStatus, FilterEvent, SmoothedState, StateEstimate, json_schema
-
-        self._w = McapLogWriter(path, metadata=metadata)
-        from fusion import outputs as fo
-
-        self._types = (StateEstimate, SmoothedState, AidStatus, FilterEvent)
-        self._integrity = {name: getattr(fo, name) for name in ("IntegrityStatus", "IntegrityEvent")
-                           if hasattr(fo, name)}
-        self._schemas = {cls: json_schema(cls) for cls in (*self._types, *self._integrity.values())}
-
-    def write(self, o: Any) -> None:
-        from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
-        from fusion.outputs import AidStatus, FilterEvent, SmoothedState, StateEstimate
-
-        t = int(max(o.t_ns, 0))
-        w = self._w
-        if isinstance(o, (StateEstimate, SmoothedState)):
-            topic = "/fusion/state" if isinstance(o, StateEstimate) else "/fusion/smoothed"
-            w.write_json(topic, f"runwaynav.{type(o).__name__}", self._schemas[type(o)], o.payload(), t)
-            msg = PoseInFrame(frame_id="ned")
-            msg.timestamp.seconds, msg.timestamp.nanos = t // 1_000_000_000, t % 1_000_000_000
-            msg.pose.position.x, msg.pose.position.y, msg.pose.position.z = (float(v) for v in o.p_BinN_m)
-            qw, qx, qy, qz = (float(v) for v in o.q_BtoN_wxyz)
-            msg.pose.orientation.w, msg.pose.orientation.x = qw, qx
-            msg.pose.orientation.y, msg.pose.orientation.z = qy, qz
-            w.write_foxglove(topic + "/pose", msg, t)
-        elif isinstance(o, AidStatus):
-            w.write_json(f"/fusion/aid/{o.sensor}", "runwaynav.AidStatus", self._schemas[AidStatus],
-                         o.payload(), int(max(o.arrival_t_ns, 0)), t)
-        elif isinstance(o, FilterEvent):
-            w.write_json("/fusion/events", "runwaynav.FilterEvent", self._schemas[FilterEvent],
-                         o.payload(), t)
-        elif type(o) is self._integrity.get("IntegrityStatus"):
-            w.write_json("/integrity/status", "runwaynav.IntegrityStatus", self._schemas[type(o)],
-                         o.payload(), t)
-        elif type(o) is self._integrity.get("IntegrityEvent"):
-            w.write_json("/integrity/events", "runwaynav.IntegrityEvent", self._schemas[type(o)],
-                         o.payload(), t)
-
-    def write_summary(self, summary: dict[str, Any], t_ns: int) -> None:
-        self._w.write_json("/live/summary", "runwaynav.LiveSummary", {"type": "object"},
-                           summary, max(int(t_ns), 0))
-
-    def close(self) -> None:
-        self._w.close()
-
-
 class LiveSession:
     """The live loop: link in, filter, sender out, recordings. ``run()`` returns the summary."""
 
@@ -639,7 +590,7 @@ class LiveSession:
         self.gnss_shift_ns = 0
         self.rig: Any = None
         self.metadata: dict[str, str] = {}
-        self.writer: _Writer | None = None
+        self.writer: Any = None  # the result MCAP (fusion.outputs.ResultMcapWriter)
         self.sender: Any = None
         self._out_conn: Any = None
         self.pre: deque = deque(maxlen=PRE_ANCHOR_RECORDS)
@@ -739,8 +690,11 @@ class LiveSession:
                 self.rig.cameras, self._first_records)
             self.integrity_note = note
         else:
+            # live keeps its own latency statistics: the filter's lists small (100 000 samples
+            # each by default, ~13 MB a filter that is never restarted fills over its hours)
             self.filt = make_filter(self.args.estimator, self.fusion_options, self.rig.runway,
-                                    self.metadata, self.rig.cameras)
+                                    self.metadata, self.rig.cameras,
+                                    latency_history=LIVE_LATENCY_HISTORY)
         self._last_imu_ns = None
 
     def _anchor(self) -> None:
@@ -773,7 +727,9 @@ class LiveSession:
                     "vision_coupling": self.fusion_options.vision_coupling.value,
                     "connection": self.args.connection, "rig": self.rig.note,
                     "gnss_latency_ms_applied_live": f"{latency:g}"}
-            self.writer = _Writer(self.args.out, {k: str(v) for k, v in meta.items()})
+            from fusion.outputs import ResultMcapWriter
+
+            self.writer = ResultMcapWriter(self.args.out, {k: str(v) for k, v in meta.items()})
             for n in notes:
                 self.writer.write(FilterEvent(0, "metadata", n))
         self._start_filter()
@@ -981,7 +937,8 @@ class LiveSession:
             self._finish_filter()
             summary = self.summary(time.monotonic() - t_start)
             if self.writer is not None:
-                self.writer.write_summary(summary, self.last_t_ns)
+                self.writer.write_json("/live/summary", "runwaynav.LiveSummary",
+                                       {"type": "object"}, summary, self.last_t_ns)
                 self.writer.close()
             self.sender.close()
             if self._out_conn is not None:

@@ -238,13 +238,18 @@ def options_for_log(options, metadata: Mapping[str, str], profile: bool = False)
 # --------------------------------------------------------------------------------------------
 # running a filter
 # --------------------------------------------------------------------------------------------
-def make_filter(estimator: str, options, runway, metadata, cameras):
-    """A :class:`fusion.filter.NavigationFilter` (``graph``) or :class:`fusion.ekf.EkfFilter`."""
+def make_filter(estimator: str, options, runway, metadata, cameras, *,
+                latency_history: int | None = None):
+    """A :class:`fusion.filter.NavigationFilter` (``graph``) or :class:`fusion.ekf.EkfFilter`.
+
+    ``latency_history``: the graph filter's latency samples kept per list (None: its default,
+    which a replay's summary reads; ``live`` keeps its own statistics and passes a small one)."""
     from datasets.errors import RunwaynavError
 
     if estimator == "graph":
-        from fusion.filter import NavigationFilter
-        return NavigationFilter(options, runway, metadata, cameras)
+        from fusion.filter import LATENCY_HISTORY, NavigationFilter
+        return NavigationFilter(options, runway, metadata, cameras,
+                                latency_history=latency_history or LATENCY_HISTORY)
     try:
         from fusion.ekf import EkfFilter, EkfOptions
     except ImportError as exc:
@@ -372,55 +377,15 @@ def run_filter(filt, inputs: Sequence[Any], label: str = "replaying") -> Run:
 def write_result_mcap(path: str | Path, outputs: Sequence[Any], metadata: Mapping[str, str],
                       positions: Mapping[str, tuple[Any, Any]] | None = None) -> None:
     """The result MCAP: states, smoothed states, aid statuses, events (and, when the outputs
-    hold them, ``/integrity/status`` and ``/integrity/events``).
+    hold them, ``/integrity/status`` and ``/integrity/events``), written by
+    :func:`fusion.outputs.write_result_mcap` (the writer ``runwaynav live`` uses as well).
 
     ``positions``: extra tracks to show beside ours in Foxglove, topic -> ``(t_s (n,),
     p_inN_m (n, 3))``, written as ``foxglove.PoseInFrame`` (frame ``ned``, identity attitude).
     """
-    from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
+    from fusion.outputs import write_result_mcap as write
 
-    from datasets.logs import McapLogWriter
-    from fusion import outputs as fo
-
-    kinds = [fo.StateEstimate, fo.SmoothedState, fo.AidStatus, fo.FilterEvent]
-    integrity = {name: getattr(fo, name) for name in ("IntegrityStatus", "IntegrityEvent")
-                 if hasattr(fo, name)}
-    schemas = {cls: fo.json_schema(cls) for cls in kinds}
-    deep_schema = getattr(fo, "integrity_json_schema", fo.json_schema)
-    schemas.update({cls: deep_schema(cls) for cls in integrity.values()})
-    with McapLogWriter(path, metadata=dict(metadata)) as w:
-        for o in outputs:
-            t = int(max(o.t_ns, 0))
-            cls = type(o)
-            if cls in (fo.StateEstimate, fo.SmoothedState):
-                topic = "/fusion/state" if cls is fo.StateEstimate else "/fusion/smoothed"
-                w.write_json(topic, f"runwaynav.{cls.__name__}", schemas[cls], o.payload(), t)
-                msg = PoseInFrame(frame_id="ned")
-                msg.timestamp.seconds, msg.timestamp.nanos = t // 1_000_000_000, t % 1_000_000_000
-                msg.pose.position.x, msg.pose.position.y, msg.pose.position.z = (float(v) for v in o.p_BinN_m)
-                qw, qx, qy, qz = (float(v) for v in o.q_BtoN_wxyz)
-                msg.pose.orientation.w, msg.pose.orientation.x = qw, qx
-                msg.pose.orientation.y, msg.pose.orientation.z = qy, qz
-                w.write_foxglove(topic + "/pose", msg, t)
-            elif cls is fo.AidStatus:
-                w.write_json(f"/fusion/aid/{o.sensor}", "runwaynav.AidStatus", schemas[cls],
-                             o.payload(), int(max(o.arrival_t_ns, 0)), t)
-            elif cls is fo.FilterEvent:
-                w.write_json("/fusion/events", "runwaynav.FilterEvent", schemas[cls], o.payload(), t)
-            elif cls is integrity.get("IntegrityStatus"):
-                w.write_json("/integrity/status", "runwaynav.IntegrityStatus", schemas[cls],
-                             o.payload(), t)
-            elif cls is integrity.get("IntegrityEvent"):
-                w.write_json("/integrity/events", "runwaynav.IntegrityEvent", schemas[cls],
-                             o.payload(), t)
-        for topic, (t_s, p_inN_m) in (positions or {}).items():
-            for t_k, p_k in zip(t_s, p_inN_m):
-                t = int(max(round(float(t_k) * 1e9), 0))
-                msg = PoseInFrame(frame_id="ned")
-                msg.timestamp.seconds, msg.timestamp.nanos = t // 1_000_000_000, t % 1_000_000_000
-                msg.pose.position.x, msg.pose.position.y, msg.pose.position.z = (float(v) for v in p_k)
-                msg.pose.orientation.w = 1.0
-                w.write_foxglove(topic, msg, t)
+    write(path, outputs, metadata, positions)
 
 
 def measurement_counts(outputs: Sequence[Any]) -> dict[str, dict[str, Any]]:
