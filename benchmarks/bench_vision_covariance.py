@@ -233,7 +233,7 @@ def collect_static(camera_name: str, seed: int, renderer_seed: int | None = None
 
     from datasets.camera import load_camera
     from datasets.frames import R_from_quat_wxyz
-    from datasets.render.renderer import Renderer, camera_pose_on_approach
+    from datasets.render.renderer import Renderer, scattered_approach_poses
     from datasets.runway import load_runway
     from vision.detector import MarkerDetector
 
@@ -242,14 +242,9 @@ def collect_static(camera_name: str, seed: int, renderer_seed: int | None = None
     renderer = Renderer(cam, runway, seed=16 * seed + 5 if renderer_seed is None
                         else renderer_seed)
     detector = MarkerDetector(cam, runway.marker, collection_options())
-    rng = np.random.default_rng(seed)
     out: list[Sample] = []
     t0 = time.process_time()
-    for k, dist in enumerate(np.linspace(80.0, 600.0, n_frames)):
-        height = dist * np.tan(np.radians(3.0)) + rng.uniform(-3.0, 3.0)
-        R, p = camera_pose_on_approach(dist, max(height, 4.0), rng.uniform(-8.0, 8.0),
-                                       rng.uniform(-1.5, 1.5), rng.uniform(-5.0, -2.0),
-                                       rng.uniform(-4.0, 4.0))
+    for k, (R, p) in enumerate(scattered_approach_poses(n_frames, seed)):
         frame = renderer.render(R, p, frame_id=k)
         image = cv2.imdecode(np.frombuffer(frame.encode(), np.uint8), cv2.IMREAD_UNCHANGED)
         det = detector.detect(image)

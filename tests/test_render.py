@@ -743,3 +743,22 @@ def test_painted_kinds_select_the_marks():
     assert all_marks.sum() > 1.5 * bars.sum()
     far_edge_v = truth.corners_px[:, 2:, 1].min()
     assert np.abs(bars[: int(far_edge_v) - 3]).max() == 0  # nothing beyond the bars
+
+
+def test_scattered_approach_poses_keep_their_draws():
+    """The static frames of the covariance checks: the same draws as the loop they replaced
+    (a change would silently move the calibration), spaced over the range, above 4 m."""
+    from datasets.render import camera_pose_on_approach, scattered_approach_poses
+
+    poses = scattered_approach_poses(5, seed=7, distance_range_m=(100.0, 500.0))
+    rng = np.random.default_rng(7)
+    for (R, p), dist in zip(poses, np.linspace(100.0, 500.0, 5)):
+        height = dist * np.tan(np.radians(3.0)) + rng.uniform(-3.0, 3.0)
+        R0, p0 = camera_pose_on_approach(dist, max(height, 4.0), rng.uniform(-8.0, 8.0),
+                                         rng.uniform(-1.5, 1.5), rng.uniform(-5.0, -2.0),
+                                         rng.uniform(-4.0, 4.0))
+        np.testing.assert_array_equal(R, R0)
+        np.testing.assert_array_equal(p, p0)
+    assert scattered_approach_poses(0, seed=1) == []
+    with pytest.raises(ValueError, match="n must be"):
+        scattered_approach_poses(-1, seed=1)

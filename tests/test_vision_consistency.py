@@ -8,7 +8,7 @@ import pytest
 
 from datasets.camera import load_camera
 from datasets.frames import R_from_quat_wxyz
-from datasets.render.renderer import Renderer, camera_pose_on_approach
+from datasets.render.renderer import Renderer, camera_pose_on_approach, scattered_approach_poses
 from datasets.runway import load_runway
 from vision import MarkerDetector
 from vision.evaluation import pose_nees, pose_tangent_error
@@ -34,13 +34,8 @@ def test_pose_nees_on_rendered_poses(camera_name="sztaki-narrow"):
     runway = load_runway("septfonds")
     renderer = Renderer(cam, runway, seed=5)
     detector = MarkerDetector(cam, runway.marker)
-    rng = np.random.default_rng(7)
     nees = []
-    for k, dist in enumerate(np.linspace(80.0, 600.0, 30)):
-        height = dist * np.tan(np.radians(3.0)) + rng.uniform(-3.0, 3.0)
-        R, p = camera_pose_on_approach(dist, max(height, 4.0), rng.uniform(-8.0, 8.0),
-                                       rng.uniform(-1.5, 1.5), rng.uniform(-5.0, -2.0),
-                                       rng.uniform(-4.0, 4.0))
+    for k, (R, p) in enumerate(scattered_approach_poses(30, seed=7)):
         frame = renderer.render(R, p, frame_id=k)
         image = cv2.imdecode(np.frombuffer(frame.encode(), np.uint8), cv2.IMREAD_UNCHANGED)
         det = detector.detect(image)

@@ -111,6 +111,16 @@ def _h(H: np.ndarray, xz: np.ndarray) -> np.ndarray:
         return q[:, :2] / q[:, 2:3]
 
 
+def _inside_image(raw: np.ndarray, shape_hw: tuple[int, int]) -> np.ndarray:
+    """Per search line (``raw``: lines x samples x 2 image px), all of its samples finite and
+    inside the image."""
+    h, w = shape_hw
+    inside = np.all(np.isfinite(raw), axis=2).all(axis=1)
+    inside &= (raw[..., 0].min(axis=1) >= 0) & (raw[..., 0].max(axis=1) <= w - 1)
+    inside &= (raw[..., 1].min(axis=1) >= 0) & (raw[..., 1].max(axis=1) <= h - 1)
+    return inside
+
+
 def _one_edge(gray: np.ndarray, camera: Camera, H: np.ndarray, x_m: float, sign: float,
               z0: float, z1: float, o: SideLineOptions) -> SideLine:
     """One runway edge: :func:`_one_edge_reference` with the sampling grid and everything
@@ -125,10 +135,7 @@ def _one_edge(gray: np.ndarray, camera: Camera, H: np.ndarray, x_m: float, sign:
         return SideLine.missing("edge not in front of the camera")
     P, d, pts = P[ok], d[ok], pts[ok]
     raw = camera.intrinsics.distort_pixels(pts) if camera.intrinsics.has_distortion else pts
-    h, w = gray.shape
-    inside = np.all(np.isfinite(raw), axis=2).all(axis=1)
-    inside &= (raw[..., 0].min(axis=1) >= 0) & (raw[..., 0].max(axis=1) <= w - 1)
-    inside &= (raw[..., 1].min(axis=1) >= 0) & (raw[..., 1].max(axis=1) <= h - 1)
+    inside = _inside_image(raw, gray.shape)
     if inside.sum() < o.min_points:
         return SideLine.missing("edge outside the image")
     P, d, raw = P[inside], d[inside], raw[inside]
@@ -166,10 +173,7 @@ def _one_edge_reference(gray: np.ndarray, camera: Camera, H: np.ndarray, x_m: fl
     s = np.arange(-o.search_px - o.moment_px, o.search_px + o.moment_px + o.step_px / 2, o.step_px)
     pts = P[:, None, :] + s[None, :, None] * d[:, None, :]
     raw = camera.intrinsics.distort_pixels(pts) if camera.intrinsics.has_distortion else pts
-    h, w = gray.shape
-    inside = np.all(np.isfinite(raw), axis=2).all(axis=1)
-    inside &= (raw[..., 0].min(axis=1) >= 0) & (raw[..., 0].max(axis=1) <= w - 1)
-    inside &= (raw[..., 1].min(axis=1) >= 0) & (raw[..., 1].max(axis=1) <= h - 1)
+    inside = _inside_image(raw, gray.shape)
     if inside.sum() < o.min_points:
         return SideLine.missing("edge outside the image")
     P, d, pts, raw = P[inside], d[inside], pts[inside], raw[inside]

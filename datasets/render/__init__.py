@@ -19,10 +19,11 @@ from datasets.render.renderer import (
     camera_pose_on_approach,
     motion_kernel,
     runway_free_poses,
+    scattered_approach_poses,
 )
 
 __all__ = [
     "ImageEncoding", "RenderOptions", "RenderOptionsError", "RenderPreset", "Season",
     "RenderedFrame", "Renderer", "RenderHook", "camera_pose_on_approach", "motion_kernel",
-    "runway_free_poses",
+    "runway_free_poses", "scattered_approach_poses",
 ]

@@ -224,6 +224,24 @@ def runway_free_poses(
     return poses
 
 
+def scattered_approach_poses(n: int, seed: int, distance_range_m: tuple[float, float] = (80.0, 600.0)
+                             ) -> list[tuple[F64, F64]]:
+    """``n`` camera poses ``(R_CtoR, p_CinR_m)`` scattered about the 3 deg path, at distances
+    evenly spaced over ``distance_range_m``: height +-3 m about the path (at least 4 m),
+    lateral +-8 m, yaw +-1.5 deg, pitch -5..-2 deg, roll +-4 deg, drawn from ``seed`` (the
+    static frames of the vision covariance checks)."""
+    if n < 0:
+        raise ValueError(f"n must be >= 0, got {n}")
+    rng = np.random.default_rng(seed)
+    poses = []
+    for dist in np.linspace(distance_range_m[0], distance_range_m[1], n):
+        height = dist * np.tan(np.radians(3.0)) + rng.uniform(-3.0, 3.0)
+        poses.append(camera_pose_on_approach(dist, max(height, 4.0), rng.uniform(-8.0, 8.0),
+                                             rng.uniform(-1.5, 1.5), rng.uniform(-5.0, -2.0),
+                                             rng.uniform(-4.0, 4.0)))
+    return poses
+
+
 # ------------------------------------------------------------------------------------------------
 # Per-camera geometry (cached)
 # ------------------------------------------------------------------------------------------------
