@@ -474,18 +474,18 @@ def main(argv: list[str] | None = None) -> int:
     if overrides or args.uniform_wear:
         print(f"render overrides {overrides}, uniform wear {args.uniform_wear}")
 
-    base = replace(DetectorOptions(), **BASELINE)
-    v_base = np.array([nees(s, reported_cov_pose(s, base)) for s in samples])
-    cells = cell_table(samples, v_base)
-    sc_base, worst_base = score(cells)
+    def evaluated(options):
+        v = np.array([nees(s, reported_cov_pose(s, options)) for s in samples])
+        cells = cell_table(samples, v)
+        return v, cells, *score(cells)
+
+    v_base, cells, sc_base, worst_base = evaluated(replace(DetectorOptions(), **BASELINE))
     print(f"\nbaseline (the defaults before) {BASELINE}: score {sc_base:.4f}, worst cell "
           f"|log(mean/6)| {worst_base:.2f}\nNEES mean (median) per cell:\n{_format(cells)}\n"
           f"pooled:\n{_pooled(samples, v_base)}")
     default = DetectorOptions()
     cur = {k: getattr(default, k) for k in PARAMS}
-    v_cur = np.array([nees(s, reported_cov_pose(s, default)) for s in samples])
-    cells = cell_table(samples, v_cur)
-    sc_cur, worst_cur = score(cells)
+    v_cur, cells, sc_cur, worst_cur = evaluated(default)
     print(f"\ncurrent defaults {cur}: score {sc_cur:.4f} (baseline {sc_base:.4f}, ratio "
           f"{sc_cur / sc_base:.2f}), worst cell |log(mean/6)| {worst_cur:.2f}\n"
           f"NEES mean (median) per cell:\n{_format(cells)}\npooled:\n{_pooled(samples, v_cur)}")

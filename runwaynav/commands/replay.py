@@ -249,7 +249,8 @@ def make_filter(estimator: str, options, runway, metadata, cameras, *,
     if estimator == "graph":
         from fusion.filter import LATENCY_HISTORY, NavigationFilter
         return NavigationFilter(options, runway, metadata, cameras,
-                                latency_history=latency_history or LATENCY_HISTORY)
+                                latency_history=(LATENCY_HISTORY if latency_history is None
+                                                 else latency_history))
     try:
         from fusion.ekf import EkfFilter, EkfOptions
     except ImportError as exc:
