@@ -19,6 +19,19 @@ approach (``records_to_tlog``: HIGHRES_IMU 200 Hz, GPS_INPUT 5 Hz, SCALED_PRESSU
    healthy link (issue 8: a reboot missed let the filter's latency lists fill).
 
 Run: ``python -m benchmarks live`` (``RUNWAYNAV_LIVE_SOAK_S=600`` for the full soak).
+
+Memory hunting: ``RUNWAYNAV_LIVE_TRACE=DIR`` runs each live process under :func:`trace_live`
+(``python -m benchmarks.bench_live trace-live FILE ...``), which every
+``RUNWAYNAV_LIVE_TRACE_S`` seconds (default 30) appends to ``DIR/NAME.trace.txt`` the RSS, the
+C heap (glibc ``mallinfo2``: in use / free), the Python objects by type that grew, and, with
+``RUNWAYNAV_LIVE_TRACE_FRAMES`` > 0 (default 0: tracing off, the process runs at full speed),
+the top 20 tracemalloc differences by traceback against the previous and the first snapshot;
+``RUNWAYNAV_LIVE_TRACE_TRIM=1`` then calls glibc's ``malloc_trim(0)`` and notes the RSS after it
+(how much of the RSS is free heap the allocator kept, not memory in use). Between samples the C
+heap is read every second; a change of its total (in use + free) by more than 1 MB is noted
+with the session's state (queue, records too late, restarts), to find what makes it.
+``RUNWAYNAV_LIVE_ONLY=flood`` (or ``soak``, ``latency``) runs only that session and
+``RUNWAYNAV_LIVE_NO_RECORD=1`` adds ``--no-record``.
 """
 from __future__ import annotations
 
@@ -73,8 +86,14 @@ def _session(tmp: Path, name: str, tlog: Path, live_args: list[str], play_args: 
     port = _port()
     summary = tmp / f"{name}.json"
     err = tmp / f"{name}.err"
+    trace_dir = os.environ.get("RUNWAYNAV_LIVE_TRACE")
+    head = ([PY, "-m", "benchmarks.bench_live", "trace-live",
+             str(Path(trace_dir).resolve() / f"{name}.trace.txt")] if trace_dir
+            else [PY, "-m", "runwaynav.cli"])
+    if os.environ.get("RUNWAYNAV_LIVE_NO_RECORD"):
+        live_args = [*live_args, "--no-record"]
     live = subprocess.Popen(
-        [PY, "-m", "runwaynav.cli", "live", f"udpin:127.0.0.1:{port}", "--json", str(summary),
+        [*head, "live", f"udpin:127.0.0.1:{port}", "--json", str(summary),
          "--record", str(tmp / name), "--idle-exit-s", "2", "--duration-s", str(wall_s + 120),
          *live_args], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=open(err, "w"),
         start_new_session=True)
@@ -143,7 +162,10 @@ def _print(name: str, s: dict) -> None:
             print(f"    main-thread CPU time from taking the packet to the estimate out: median "
                   f"{cpu['median']:.2f} ms, p99 {cpu['p99']:.2f} ms, max {cpu['max']:.1f} ms "
                   "(the latency without waiting for a CPU)")
-    print(f"    memory: {_memory(s['rss'])}")
+    trim = s.get("heap_trim")
+    print(f"    memory: {_memory(s['rss'])}"
+          + (f"; C heap trimmed {trim['trims']} times when idle ({trim['released']} gave memory "
+             "back)" if trim and trim["available"] else ""))
 
 
 def main() -> None:
@@ -156,20 +178,137 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         tlog = _approach_tlog(tmp / "approach.tlog")
-        s = _session(tmp, "latency", tlog, ["--rate-hz", "0", "--out", str(tmp / "latency.mcap")],
-                     [], 40.0)
-        _print("latency (recorded rate, every estimate sent, result MCAP written)", s)
-        s = _session(tmp, "soak", tlog, ["--queue-size", "2000"],
-                     ["--speed", "10", "--loop", "--duration-s", str(soak_s)], soak_s)
-        _print(f"soak (10x rate, {soak_s:.0f} s, looped: a reboot per pass)", s)
-        s = _session(tmp, "flood", tlog, ["--queue-size", "2000", "--output-timeout-s", "0.5"],
-                     ["--speed", f"{flood_speed:g}", "--loop", "--duration-s", str(flood_s), "--loss", "0.2",
-                      "--duplicate", "0.1", "--reorder", "0.1", "--burst-every-s", "5",
-                      "--burst-s", "1.0"], flood_s)
-        _print(f"flood ({flood_speed:g}x, 20 % loss, 10 % duplicates, 10 % reordered, bursts; "
-               f"{flood_s:.0f} s)", s)
+        only = os.environ.get("RUNWAYNAV_LIVE_ONLY")
+        if only in (None, "", "latency"):
+            s = _session(tmp, "latency", tlog,
+                         ["--rate-hz", "0", "--out", str(tmp / "latency.mcap")], [], 40.0)
+            _print("latency (recorded rate, every estimate sent, result MCAP written)", s)
+        if only in (None, "", "soak"):
+            s = _session(tmp, "soak", tlog, ["--queue-size", "2000"],
+                         ["--speed", "10", "--loop", "--duration-s", str(soak_s)], soak_s)
+            _print(f"soak (10x rate, {soak_s:.0f} s, looped: a reboot per pass)", s)
+        if only in (None, "", "flood"):
+            s = _session(tmp, "flood", tlog, ["--queue-size", "2000", "--output-timeout-s", "0.5"],
+                         ["--speed", f"{flood_speed:g}", "--loop", "--duration-s", str(flood_s),
+                          "--loss", "0.2", "--duplicate", "0.1", "--reorder", "0.1",
+                          "--burst-every-s", "5", "--burst-s", "1.0"], flood_s)
+            _print(f"flood ({flood_speed:g}x, 20 % loss, 10 % duplicates, 10 % reordered, "
+                   f"bursts; {flood_s:.0f} s)", s)
     print(f"  load average at the end {os.getloadavg()[0]:.1f}")
 
 
+def _c_heap() -> tuple[int, int] | None:
+    """(bytes in use, bytes free) of glibc's malloc heap (``mallinfo2``), None without it."""
+    import ctypes
+
+    class _Mallinfo2(ctypes.Structure):
+        _fields_ = [(f, ctypes.c_size_t) for f in (
+            "arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks", "fsmblks", "uordblks",
+            "fordblks", "keepcost")]
+
+    try:
+        fn = ctypes.CDLL("libc.so.6").mallinfo2
+    except (OSError, AttributeError):
+        return None
+    fn.restype = _Mallinfo2
+    m = fn()
+    return m.uordblks + m.hblkhd, m.fordblks
+
+
+def trace_live(out: Path, argv: list[str]) -> int:
+    """``runwaynav`` with ``argv`` in this process, a sampler thread appending to ``out`` every
+    ``RUNWAYNAV_LIVE_TRACE_S`` s: RSS, the C heap, Python objects by type that grew and (with
+    ``RUNWAYNAV_LIVE_TRACE_FRAMES`` > 0) tracemalloc's top 20 differences by traceback."""
+    import gc
+    import threading
+    import tracemalloc
+    from collections import Counter
+
+    from runwaynav import cli
+
+    every_s = float(os.environ.get("RUNWAYNAV_LIVE_TRACE_S", "30"))
+    frames = int(os.environ.get("RUNWAYNAV_LIVE_TRACE_FRAMES", "0"))
+    trim = bool(os.environ.get("RUNWAYNAV_LIVE_TRACE_TRIM"))
+    if frames > 0:
+        tracemalloc.start(frames)
+    stop = threading.Event()
+    t0 = time.monotonic()
+
+    def sample(fh, first, prev, prev_types):
+        rss = _rss_mb(os.getpid())
+        heap = _c_heap()
+        types = Counter(type(o).__name__ for o in gc.get_objects())
+        fh.write(f"\n== t = {time.monotonic() - t0:.0f} s: RSS {rss:.1f} MB; C heap "
+                 + (f"in use {heap[0] / 1e6:.2f} MB, free {heap[1] / 1e6:.2f} MB" if heap else "n/a")
+                 + f"; {sum(types.values())} gc objects; load {os.getloadavg()[0]:.1f}\n")
+        if trim:
+            import ctypes
+
+            ctypes.CDLL("libc.so.6").malloc_trim(0)
+            fh.write(f"  after malloc_trim(0): RSS {_rss_mb(os.getpid()):.1f} MB\n")
+        if prev_types is not None:
+            grew = sorted(((n - prev_types.get(k, 0), k) for k, n in types.items()), reverse=True)
+            fh.write("  objects grown: " + ", ".join(f"{k} {d:+d}" for d, k in grew[:12] if d)
+                     + "\n")
+        snap = None
+        if frames > 0:
+            snap = tracemalloc.take_snapshot().filter_traces(
+                [tracemalloc.Filter(False, tracemalloc.__file__)])
+            cur, peak = tracemalloc.get_traced_memory()
+            fh.write(f"  tracemalloc: {cur / 1e6:.2f} MB traced (peak {peak / 1e6:.2f})\n")
+            for label, base in (("since the previous", prev), ("since the first", first)):
+                if base is None:
+                    continue
+                fh.write(f"  top 20 {label} snapshot:\n")
+                for st in snap.compare_to(base, "traceback")[:20]:
+                    fh.write(f"    {st.size_diff / 1024:+9.1f} KiB {st.count_diff:+7d} blocks "
+                             f"(now {st.size / 1024:.1f} KiB)\n")
+                    for line in st.traceback.format()[-2 * frames:]:
+                        fh.write(f"        {line}\n")
+        fh.flush()
+        return snap, types
+
+    def session_state() -> str:
+        for o in gc.get_objects():
+            if type(o).__name__ == "LiveSession" and hasattr(o, "counts"):  # constructed
+                q = len(getattr(o.link, "_queue", ()))
+                last = o.restarts[-1]["reason"] if o.restarts else ""
+                return (f"queue {q}, too late {o.too_late}, restarts {o.restart_count} (last: "
+                        f"{last[:60]}), estimates {o.counts.get('estimates', 0)}")
+        return "no session yet"
+
+    def sampler() -> None:
+        with open(out, "w") as fh:
+            fh.write(f"trace of runwaynav {' '.join(argv)} every {every_s:g} s, "
+                     f"tracemalloc frames {frames}\n")
+            first = prev = types = None
+            while True:
+                snap, types = sample(fh, first, prev, types)
+                first = first or snap
+                prev = snap
+                due = time.monotonic() + every_s
+                heap = _c_heap()
+                while time.monotonic() < due:
+                    if stop.wait(min(1.0, max(due - time.monotonic(), 0.0))):
+                        return
+                    now = _c_heap()
+                    if heap and now and abs(sum(now) - sum(heap)) > 1e6:
+                        fh.write(f"  t = {time.monotonic() - t0:.0f} s: C heap {sum(heap) / 1e6:.2f}"
+                                 f" -> {sum(now) / 1e6:.2f} MB (in use {now[0] / 1e6:.2f}), RSS "
+                                 f"{_rss_mb(os.getpid()):.1f} MB; {session_state()}\n")
+                        fh.flush()
+                    heap = now
+
+    thread = threading.Thread(target=sampler, name="trace-live", daemon=True)
+    thread.start()
+    try:
+        return cli.main(argv)
+    finally:
+        stop.set()
+        thread.join(timeout=60)
+
+
 if __name__ == "__main__":
+    if sys.argv[1:2] == ["trace-live"]:
+        sys.exit(trace_live(Path(sys.argv[2]), sys.argv[3:]))
     main()

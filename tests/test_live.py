@@ -551,6 +551,61 @@ def test_latency_histogram_percentiles():
     assert h.percentile_ms(100) == h.max_ns / 1e6 == x.max() / 1e6
 
 
+def test_the_heap_trimmer_trims_at_most_once_per_interval():
+    from runwaynav.commands.live import HEAP_TRIM_EVERY_S, HeapTrimmer
+
+    now = [100.0]
+    trimmer = HeapTrimmer(clock=lambda: now[0])
+    assert trimmer.every_s == HEAP_TRIM_EVERY_S and trimmer.available  # glibc here
+    done = []
+    for step in range(100):  # 0.5 s apart: 50 s
+        now[0] += 0.5
+        done.append(trimmer.maybe_trim())
+    assert trimmer.trims == sum(done) == int(50 // HEAP_TRIM_EVERY_S)
+    assert not any(done[: int(HEAP_TRIM_EVERY_S / 0.5) - 1])  # not before the first interval
+    assert trimmer.summary()["trims"] == trimmer.trims
+
+
+def _rss_mb():
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024.0
+    raise AssertionError("no VmRSS")
+
+
+def test_the_heap_trimmer_gives_back_what_a_transient_peak_left():
+    """The live process's RSS stepped up for good after a transient peak of C memory: freed,
+    but kept by glibc (below memory still in use, or at the top under glibc's trim threshold:
+    here the threshold is raised so that the 4 MB freed stay whatever else the process did)."""
+    import ctypes
+
+    from runwaynav.commands.live import HeapTrimmer
+
+    M_TRIM_THRESHOLD = -1
+    libc = ctypes.CDLL(None)
+    libc.malloc.restype, libc.malloc.argtypes = ctypes.c_void_p, [ctypes.c_size_t]
+    libc.free.argtypes = [ctypes.c_void_p]
+    libc.mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
+    assert libc.mallopt(M_TRIM_THRESHOLD, 1 << 30)
+    try:
+        blocks = [libc.malloc(4000) for _ in range(1000)]
+        for b in blocks:
+            ctypes.memset(b, 1, 4000)  # resident
+        pin = libc.malloc(4000)  # in use after them
+        base = _rss_mb()
+        for b in blocks:
+            libc.free(b)
+        kept = _rss_mb()
+        assert kept > base - 1.0  # freed, still resident
+        trimmer = HeapTrimmer(every_s=0.0)
+        assert trimmer.maybe_trim()
+        assert _rss_mb() < kept - 3.0  # the 4 MB given back
+        assert trimmer.released == 1
+        libc.free(pin)
+    finally:
+        libc.mallopt(M_TRIM_THRESHOLD, 128 * 1024)  # glibc's default
+
+
 @pytest.mark.parametrize("kw, key", [
     ({"system_id": 0}, "system_id"), ({"messages": ("attitude",)}, "messages"),
     ({"rate_hz": -1.0}, "rate_hz"), ({"signing_key": b"x"}, "signing_key"),

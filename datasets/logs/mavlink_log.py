@@ -41,7 +41,8 @@ rejected and counted by reason, never passed on. Damage below the message level 
 bytes the parser skipped to resynchronise, an incomplete last record (a truncated file), FMT
 records that cannot be used (dropped, with the messages they describe). Reports stay bounded on
 a live link: at most :data:`MAX_TIME_EVENTS` time events and :data:`MAX_REJECTION_KINDS`
-rejection reasons are kept, the rest only counted.
+rejection reasons are kept, the rest only counted; the boot clock keeps at most
+:data:`MAX_CLOCK_SEGMENTS` segment offsets however often the sender reboots.
 """
 from __future__ import annotations
 
@@ -95,7 +96,8 @@ log = logging.getLogger("runwaynav.logs")
 
 @dataclass(frozen=True)
 class TimeEvent:
-    """Something found on a clock: ``kind`` is reboot, wrap, gap or backwards."""
+    """Something found on a clock: ``kind`` is reboot, wrap, gap, backwards or rejoin (a stream
+    whose next clock segment was no longer kept, see :class:`_BootClock`)."""
 
     kind: str
     stream: str
@@ -159,12 +161,28 @@ class MavlinkLogReport:
             self.time_events_dropped[event.kind] += 1
 
 
+#: clock segments (sender boots) a :class:`_BootClock` keeps at most: a stream that fell further
+#: behind (silent across that many reboots) rejoins the newest segment (a ``rejoin`` event)
+MAX_CLOCK_SEGMENTS = 256
+
+
 class _BootClock:
     """Makes sender boot times monotonic over reboots and wraps (one clock per log).
 
-    ``segments[i]`` is the offset (ns) added to raw times of segment i. Each stream follows the
-    segments on its own: a stream that steps back by more than the threshold moves to the next
-    segment, creating it if no other stream has yet.
+    Segment i (one per sender boot, or clock wrap) adds an offset (ns) to the raw times on it.
+    Each stream follows the segments on its own: a stream that steps back by more than the
+    threshold moves to the next segment, creating it if no other stream has yet; a new stream
+    starts on segment 0 (offset 0).
+
+    Memory is bounded on a live link whose sender reboots for hours: each stream holds the
+    offset of its own segment (``stream_off``), and of the segment list only the part a known
+    stream can still move to is kept (``_offsets``: segments ``_base`` to the newest): from the
+    lowest next segment of the known streams, and at most :data:`MAX_CLOCK_SEGMENTS`. The times
+    are those of the whole list (``tests/robustness/test_memory_bounds.py`` checks it against
+    that reference) except for a stream whose next segment is no longer kept: one silent across
+    more than :data:`MAX_CLOCK_SEGMENTS` reboots, or first seen after segments were dropped,
+    that then steps back; the whole list would put it on a segment of a boot long past (its
+    times far behind the others), here it rejoins the newest segment (a ``rejoin`` event).
     """
 
     def __init__(self, report: MavlinkLogReport, reboot_threshold_s: float,
@@ -172,38 +190,78 @@ class _BootClock:
         self.report = report
         self.reboot_ns = int(reboot_threshold_s * 1e9)
         self.gap_ns = int(gap_threshold_s * 1e9)
-        self.segments: list[int] = [0]
+        self.n_segments = 1  # segments made so far (the first, offset 0, included)
+        self._base = 0  # index of the first segment kept in _offsets
+        self._offsets: list[int] = [0]  # offsets of segments _base .. n_segments - 1
         self.max_out_ns = 0
         self.stream_seg: dict[str, int] = {}
+        self.stream_off: dict[str, int] = {}
         self.stream_last_raw: dict[str, int] = {}
 
+    @property
+    def segments_kept(self) -> int:
+        """How many segment offsets are held (bounded by :data:`MAX_CLOCK_SEGMENTS`)."""
+        return len(self._offsets)
+
+    def _next_segment(self, stream: str, seg: int, last: int, raw_ns: int, step: int,
+                      wrap_ns: int | None) -> tuple[int, int]:
+        """(segment, offset) of a stream on ``seg`` that stepped back by more than the threshold."""
+        seg += 1
+        if seg == self.n_segments:
+            wrapped = wrap_ns is not None and last > 0.9 * wrap_ns
+            offset = (self.stream_off.get(stream, 0) + wrap_ns) if wrapped else (
+                self.max_out_ns - raw_ns + _MS)
+            self._offsets.append(offset)
+            self.n_segments += 1
+            self.report.add_event(TimeEvent(
+                "wrap" if wrapped else "reboot", stream, self.max_out_ns, step / 1e9,
+                f"{stream} time went from {last / 1e9:.3f} s to {raw_ns / 1e9:.3f} s"))
+        elif seg < self._base:  # silent across the segments still kept, or new after them
+            seg = self.n_segments - 1
+            offset = self._offsets[-1]
+            self.report.add_event(TimeEvent(
+                "rejoin", stream, raw_ns + offset, step / 1e9,
+                f"{stream} time went from {last / 1e9:.3f} s to {raw_ns / 1e9:.3f} s after the "
+                "clock segments it would follow were dropped: on the newest one"))
+        else:
+            offset = self._offsets[seg - self._base]
+        return seg, offset
+
+    def _trim(self) -> None:
+        """Drop the segments no known stream can move to (below every stream's next one), and
+        all but the newest :data:`MAX_CLOCK_SEGMENTS`."""
+        low = min(self.stream_seg.values(), default=0) + 1
+        base = min(max(low, self.n_segments - MAX_CLOCK_SEGMENTS), self.n_segments - 1)
+        if base > self._base:
+            del self._offsets[:base - self._base]
+            self._base = base
+
     def to_ns(self, stream: str, raw_ns: int, wrap_ns: int | None = None) -> int:
-        seg = self.stream_seg.get(stream, 0)
+        off = self.stream_off.get(stream)
+        if off is None:  # a new stream: segment 0
+            self.stream_seg[stream] = 0
+            off = self.stream_off[stream] = 0
         last = self.stream_last_raw.get(stream)
         if last is not None:
             step = raw_ns - last
             if step < -self.reboot_ns:
-                seg += 1
-                if seg == len(self.segments):
-                    wrapped = wrap_ns is not None and last > 0.9 * wrap_ns
-                    offset = (self.segments[seg - 1] + wrap_ns) if wrapped else (
-                        self.max_out_ns - raw_ns + _MS)
-                    self.segments.append(offset)
-                    self.report.add_event(TimeEvent(
-                        "wrap" if wrapped else "reboot", stream, self.max_out_ns, step / 1e9,
-                        f"{stream} time went from {last / 1e9:.3f} s to {raw_ns / 1e9:.3f} s"))
+                seg, off = self._next_segment(stream, self.stream_seg[stream], last, raw_ns, step,
+                                              wrap_ns)
                 self.stream_seg[stream] = seg
+                self.stream_off[stream] = off
+                self._trim()
             elif step < 0:
                 self.report.add_event(TimeEvent(
-                    "backwards", stream, raw_ns + self.segments[seg], step / 1e9,
+                    "backwards", stream, raw_ns + off, step / 1e9,
                     f"{stream} time stepped back {-step / 1e6:.1f} ms"))
             elif step > self.gap_ns:
                 self.report.add_event(TimeEvent(
-                    "gap", stream, last + self.segments[seg], step / 1e9,
+                    "gap", stream, last + off, step / 1e9,
                     f"no {stream} for {step / 1e9:.2f} s"))
         self.stream_last_raw[stream] = raw_ns
-        out = raw_ns + self.segments[seg]
-        self.max_out_ns = max(self.max_out_ns, out)
+        out = raw_ns + off
+        if out > self.max_out_ns:
+            self.max_out_ns = out
         return out
 
 
@@ -398,6 +456,11 @@ class MavlinkDecoder:
             n = sum(e.kind == kind for e in rep.time_events) + rep.time_events_dropped[kind]
             if n:
                 rep.warnings.append(f"{n} clock {kind}(s): timeline continued across them")
+        n = sum(e.kind == "rejoin" for e in rep.time_events) + rep.time_events_dropped["rejoin"]
+        if n:
+            rep.warnings.append(f"{n} time(s) a stream stepped back after the clock segments it "
+                                f"would follow were dropped (more than {MAX_CLOCK_SEGMENTS} "
+                                "reboots behind): put on the newest segment")
 
     # --- shared helpers for mappers -------------------------------------------------------------
     def _stream(self, state: dict[str, Any], kind: str, mtype: str, t_ns: int) -> bool:
@@ -407,9 +470,11 @@ class MavlinkDecoder:
         chosen = rep.used.setdefault(kind, mtype)
         return chosen == mtype
 
-    @staticmethod
-    def _reject(state: dict[str, Any], reason: str) -> list[Record]:
-        state["report"].rejected[reason] += 1
+    def _reject(self, state: dict[str, Any], reason: str) -> list[Record]:
+        """Count a rejected message in the report (``state["report"]``), bounded like
+        :meth:`_count`: a reason can name a frame (a vision sender whose triggers disagree
+        made one reason per frame, the report growing by one key a frame)."""
+        self._count(reason)
         return []
 
     def _imu(self, state: dict[str, Any], mtype: str, t_ns: int, f: tuple, w: tuple) -> list[Record]:

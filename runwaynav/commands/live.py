@@ -72,6 +72,10 @@ HELD_CAMERA_RECORDS = 500
 HOST_SCATTER_SAMPLES = 200
 #: vision fixes waiting for their fusion status (for the capture -> fused latency)
 WAITING_FIXES = 256
+#: the C heap's free memory is given back to the system (glibc ``malloc_trim``) while the link
+#: is idle, at most this often (s): glibc keeps what a transient peak freed (+4 MB after a
+#: filter restart at a 4.5 s IMU gap in a 10-minute impaired flood, RSS stepped up for good)
+HEAP_TRIM_EVERY_S = 10.0
 #: while the detector works on a frame the main loop waits at most this long for the link, so
 #: that a fix waits at most this long when the link is quiet (else 5 ms; docs/live.md, budget)
 CAMERA_POLL_BUSY_S = 0.001
@@ -465,6 +469,59 @@ class LiveCamera:
         self.worker.close()
 
 
+# --- memory ------------------------------------------------------------------------------------------
+def _malloc_trim() -> Any:
+    """glibc's ``malloc_trim`` of this process, or None where the C library has none."""
+    import ctypes
+
+    try:
+        fn = ctypes.CDLL(None).malloc_trim
+    except (OSError, AttributeError):
+        return None
+    fn.argtypes = [ctypes.c_size_t]
+    fn.restype = ctypes.c_int
+    return fn
+
+
+class HeapTrimmer:
+    """Gives the C heap's free memory back to the system at most every ``every_s`` seconds.
+
+    A transient peak of C memory (GTSAM, numpy) that is freed stays in the process: glibc keeps
+    freed chunks below memory still in use, so the resident size steps up at each new peak and
+    never comes down though nothing leaks (the 10-minute impaired flood: in use flat at
+    51.5 +- 0.5 MB, free 3.5 -> 7.7 MB at one restart, RSS +3.7 MB). ``malloc_trim(0)`` returns
+    the free pages (0.3-0.5 ms for 4 MB, 14 us with nothing to return); the live loop calls
+    :meth:`maybe_trim` when no packet is waiting. Without glibc it does nothing
+    (``available`` False)."""
+
+    def __init__(self, every_s: float = HEAP_TRIM_EVERY_S,
+                 clock: Any = time.monotonic) -> None:
+        self.every_s = float(every_s)
+        self._clock = clock
+        self._next = clock() + self.every_s
+        self._fn = _malloc_trim()
+        self.trims = 0
+        self.released = 0  # trims after which glibc said memory was returned
+
+    @property
+    def available(self) -> bool:
+        return self._fn is not None
+
+    def maybe_trim(self) -> bool:
+        """Trim if ``every_s`` passed since the last one; True if it trimmed."""
+        now = self._clock()
+        if self._fn is None or now < self._next:
+            return False
+        self._next = now + self.every_s
+        self.trims += 1
+        self.released += bool(self._fn(0))
+        return True
+
+    def summary(self) -> dict[str, Any]:
+        return {"available": self.available, "every_s": self.every_s, "trims": self.trims,
+                "released": self.released}
+
+
 # --- latency statistics with bounded memory ---------------------------------------------------------
 class LatencyHistogram:
     """Latencies in log-spaced bins (1 % wide, 1 µs to 1000 s): percentiles within 1 % with
@@ -608,6 +665,7 @@ class LiveSession:
         self.last_t_ns = 0
         self._stop = False
         self._unwritten: list[Any] = []
+        self.heap = HeapTrimmer()
 
     @staticmethod
     def _camera(args: argparse.Namespace) -> "LiveCamera | None":
@@ -897,6 +955,7 @@ class LiveSession:
                 cam_items = cam.take() if cam is not None else []
                 if not items and not cam_items:  # idle: write what is kept back, then wait
                     self._flush()
+                    self.heap.maybe_trim()
                     # a running camera's records are polled at least every 5 ms, every 1 ms
                     # while the detector works on a frame
                     wait = (0.02 if cam is None or not cam.started
@@ -964,6 +1023,7 @@ class LiveSession:
             "before_frame_fed": self.pre_fed,
             "before_frame_dropped": self.pre_dropped,
             "too_late_dropped": self.too_late,
+            "heap_trim": self.heap.summary(),
             "restart_count": self.restart_count,
             "restarts": list(self.restarts),
             "sent": {"packets": dict(ss.packets), "failed": ss.failed,
