@@ -1,19 +1,24 @@
-"""The vision-error state on the demo chain (``python -m benchmarks.bench_fusion_vision_bias``).
+"""The vision-error state on the demo chain (``python -m benchmarks.bench_fusion_vision_bias
+[--seeds N ...]``).
 
 ``runwaynav demo``'s data: the built-in ``septfonds-gnss-loss`` simulated with rendered camera
 frames (every 2nd frame within 900 m of the threshold) and the marker detector's fixes in place
-of the simulated ones (``runwaynav.pipeline.simulate_with_detector``), simulated once and
-replayed through :class:`fusion.filter.NavigationFilter`: the default options, then predicted
-vision (``vision_attachment = predict``, which the state needs) with ``vision_bias`` off and on
-for a few ``(vision_bias_fraction, vision_bias_tau_s)``. Printed per run: the NEES of
-the smoothed grid nodes (all, and within 900 m where the fixes are), the fraction inside the
+of the simulated ones (``runwaynav.pipeline.simulate_with_detector``), simulated once per seed
+(the scenario's own seed, the demo's, unless ``--seeds`` is given: then the scenario's
+seed, so the rendered ground texture and paint wear change as well as the flight) and replayed through
+:class:`fusion.filter.NavigationFilter`: the defaults (the state on, split vision, the
+coupling's measured per-component ``vision_bias_fraction``) against the state off (the
+baseline: fixes fused as white noise, the default before 2026-12-15), one scalar fraction,
+predicted vision, and the key-features coupling off and on. Printed per run: the NEES of the
+smoothed grid nodes (all, and within 900 m where the fixes are), the fraction inside the
 two-sided 95 % chi-square(6) bounds, and the 95th percentile of the altitude / lateral error of
-the current state per distance bin. Not registered in ``python -m benchmarks`` (rendering and
-detection take ~1 minute).
+the current state per distance bin; with several seeds, the mean NEES per setting. Not
+registered in ``python -m benchmarks`` (rendering and detection take ~1 minute a seed).
 """
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 
 import numpy as np
 
@@ -21,13 +26,19 @@ from datasets.records import CameraFrame
 from datasets.scenario import load_scenario
 from fusion import evaluation
 from fusion.filter import NavigationFilter
-from fusion.options import Attachment, FusionOptions
+from fusion.options import Attachment, FusionOptions, VisionCoupling
 from fusion.outputs import SmoothedState, StateEstimate
 
-#: (vision attachment, vision_bias, fraction, tau_s) of the runs
-SETTINGS = ((Attachment.SPLIT, False, 0.7, 10.0), (Attachment.PREDICT, False, 0.7, 10.0),
-            (Attachment.PREDICT, True, 0.2, 60.0), (Attachment.PREDICT, True, 0.3, 10.0),
-            (Attachment.PREDICT, True, 0.3, 60.0), (Attachment.PREDICT, True, 0.5, 30.0))
+#: (label, options) of the runs; ``vision_bias_fraction = None`` is the coupling's default
+_P, _K = VisionCoupling.POSE, VisionCoupling.KEY_FEATURES
+SETTINGS = (
+    ("pose split  off (baseline)", FusionOptions(vision_bias=False)),
+    ("pose split  default", FusionOptions()),
+    ("pose split  rho 0.3 tau 10", FusionOptions(vision_bias_fraction=0.3, vision_bias_tau_s=10.0)),
+    ("pose predict default", FusionOptions(vision_attachment=Attachment.PREDICT)),
+    ("key  split  off", FusionOptions(vision_coupling=_K, vision_bias=False)),
+    ("key  split  default", FusionOptions(vision_coupling=_K)),
+)
 VISION_RANGE_M = 900.0
 
 
@@ -58,25 +69,40 @@ def _replay(sc, records, metadata, truth, options: FusionOptions) -> tuple[dict,
             evaluation.nees_summary(evaluation.pose_nees(near, truth)), cells, cpu)
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
+    import argparse
+
     from runwaynav.pipeline import simulate_with_detector
 
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.bench_fusion_vision_bias")
+    ap.add_argument("--seeds", type=int, nargs="+", default=None,
+                    help="simulation seeds (default: the scenario's own, the demo's)")
+    args = ap.parse_args(argv)
     sc = load_scenario("septfonds-gnss-loss")
-    res, det = simulate_with_detector(sc, image_every=2, vision_range_m=VISION_RANGE_M)
-    records = [r for r in res.records if not isinstance(r, CameraFrame)]
-    truth = {t.t_ns: t for t in res.truth}
-    print(f"benchmark fusion vision_bias: {sc.name}, detector fixes on every 2nd frame within "
-          f"{VISION_RANGE_M:.0f} m ({det.detected} of {det.frames} frames detected)")
-    print("  vision   bias  rho  tau s | NEES all (in 95 %) | NEES < 900 m (in 95 %) | p95 altitude / lateral, m, per bin "
-          + " ".join(f"{lo:.0f}-{hi:.0f}" for lo, hi in evaluation.DISTANCE_BINS_M))
-    for attach, on, rho, tau in SETTINGS:
-        opts = FusionOptions(vision_attachment=attach, vision_bias=on, vision_bias_fraction=rho,
-                             vision_bias_tau_s=tau)
-        a, n, cells, cpu = _replay(sc, records, res.metadata, truth, opts)
-        label = f"{attach.value:8s} " + (f"on  {rho:4.1f} {tau:5.0f}" if on else "off")
-        print(f"  {label:26s}| {a['mean']:6.2f} ({a['inside_95_fraction']:.2f}, n={a['samples']}) | "
-              f"{n['mean']:6.2f} ({n['inside_95_fraction']:.2f}, n={n['samples']}) | "
-              + "; ".join(cells) + f"   [{cpu:.1f} s CPU]")
+    means: dict[str, list[tuple[float, float]]] = {label: [] for label, _ in SETTINGS}
+    for seed in args.seeds or [None]:
+        # a seed of the whole scenario: the renderer's ground texture and paint wear change too
+        run = sc if seed is None else replace(sc, seed=seed)
+        res, det = simulate_with_detector(run, image_every=2, vision_range_m=VISION_RANGE_M)
+        records = [r for r in res.records if not isinstance(r, CameraFrame)]
+        truth = {t.t_ns: t for t in res.truth}
+        print(f"benchmark fusion vision_bias: {sc.name}, seed {sc.seed if seed is None else seed}, "
+              f"detector fixes on every 2nd frame within {VISION_RANGE_M:.0f} m ({det.detected} of "
+              f"{det.frames} frames detected)")
+        print("  vision, state              | NEES all (in 95 %) | NEES < 900 m (in 95 %) | p95 altitude / "
+              "lateral, m, per bin " + " ".join(f"{lo:.0f}-{hi:.0f}" for lo, hi in evaluation.DISTANCE_BINS_M))
+        for label, opts in SETTINGS:
+            a, n, cells, cpu = _replay(sc, records, res.metadata, truth, opts)
+            means[label].append((a["mean"], n["mean"]))
+            print(f"  {label:27s}| {a['mean']:6.2f} ({a['inside_95_fraction']:.2f}, n={a['samples']}) | "
+                  f"{n['mean']:6.2f} ({n['inside_95_fraction']:.2f}, n={n['samples']}) | "
+                  + "; ".join(cells) + f"   [{cpu:.1f} s CPU]")
+    if len(args.seeds or []) > 1:
+        base = np.mean(means[SETTINGS[0][0]], axis=0)
+        print(f"mean NEES over {len(args.seeds)} seeds (all / < 900 m), and ratio to the baseline:")
+        for label, _ in SETTINGS:
+            m = np.mean(means[label], axis=0)
+            print(f"  {label:27s}| {m[0]:6.2f} / {m[1]:6.2f}   ({m[0] / base[0]:.2f} / {m[1] / base[1]:.2f})")
 
 
 if __name__ == "__main__":

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import pydantic
 
@@ -22,7 +22,8 @@ from datasets.sensors.baro import BaroOptions
 from datasets.sensors.gnss import GnssOptions, Outage
 from datasets.sensors.ils import IlsOptions
 from datasets.sensors.imu import IMU_GRADES, ImuOptions
-from datasets.sensors.vision import CameraOptions
+from datasets.sensors.vision import (POSE_ERROR_CORRELATED_FRACTION, POSE_ERROR_CORRELATED_TAU_S,
+                                     CameraOptions)
 from datasets.turbulence import Turbulence
 
 Vec3 = tuple[float, float, float]
@@ -110,6 +111,10 @@ class _Camera(config.Schema):
     min_bar_width_px: float = pydantic.Field(2.0, ge=0, le=100)
     min_bar_length_px: float = pydantic.Field(5.0, ge=0, le=100)
     max_range_m: float = pydantic.Field(3000.0, gt=0)
+    correlated_fraction: (Annotated[float, pydantic.Field(ge=0, lt=1, allow_inf_nan=False)]
+                          | Annotated[list[Annotated[float, pydantic.Field(ge=0, lt=1, allow_inf_nan=False)]],
+                                      pydantic.Field(min_length=6, max_length=6)]) = list(POSE_ERROR_CORRELATED_FRACTION)
+    correlated_tau_s: float = pydantic.Field(POSE_ERROR_CORRELATED_TAU_S, gt=0, le=1e6, allow_inf_nan=False)
     R_BtoC_rpy_deg: Vec3 | None = None
     p_CinB_m: Vec3 | None = None
     render: _Render | None = None  # type: ignore[valid-type]

@@ -21,7 +21,8 @@ overconfident (NEES ~300 instead of 6) and let the ILS localizer's slow error bi
 estimate. With the defaults they are states of every node (``G``: GNSS, m in N; ``L``, ``E``:
 localizer, glide slope, DDM; ``fusion.graph``), the GNSS model is ``h_gnss(X) + g`` and the ILS
 model ``h_ils(X) + b``; only the rest of the reported variance is white. The detector's slow
-error can be a state too (``vision_bias``, off by default: ``fusion.graph``, ``W(k, j)``).
+error is a state too (``vision_bias``, on by default: ``fusion.graph``, ``W(k, j)``, per whitened
+component of the fix, on the fix's own node with split vision).
 
 **Camera mount.** With ``camera_extrinsic_correction`` the vision pose factor carries a mount
 correction state per camera (``fusion.graph.vision_pose_corrected_factor``);
@@ -85,7 +86,7 @@ from fusion.factors.ils import (
 from fusion.imu_monitor import AidRejectionMonitor, ImuMonitor, bridge_noise
 from fusion.factors.vision import (
     BEHIND_CAMERA_RESIDUAL_PX, PointBehindCameraError, key_features_factor, key_features_model, mount_pose,
-    vision_pose_prior_factor, vision_pose_residual,
+    vision_pose_factor, vision_pose_prior_factor, vision_pose_residual,
 )
 from fusion.graph import (
     B, C, CommitError, E, G, L, NodeCovariance, NodeValue, SmootherGraph, V, W, X, Z,
@@ -678,16 +679,29 @@ class NavigationFilter:
         if not self.options.vision_bias_states:
             return (lambda value: model, z, cov, noise_model(cov, robust, opt.robust_threshold), None)
         # the detector's slow error as a state (FusionOptions.vision_bias): h(X) + L w, with
-        # L L^T = cov; the white part is (1 - rho^2) cov
-        rho2 = self.options.vision_bias_fraction ** 2
-        L_fix = np.linalg.cholesky(cov)
-        white = (1.0 - rho2) * cov
+        # L L^T = cov; the white part is L (I - diag(rho^2)) L^T
+        _, L_fix, white = self._vision_error_split(rec, cov)
         plain = model
 
         def biased(R: np.ndarray, p: np.ndarray, v: np.ndarray, w: np.ndarray | None):
             h, J, J_v, _ = plain(R, p, v, None)
             return h + L_fix @ w, J, J_v, L_fix
         return (lambda value: biased, z, white, noise_model(white, robust, opt.robust_threshold), "w")
+
+    def _vision_error_cov(self, j: int) -> np.ndarray:
+        """The gate's covariance of camera ``j``'s vision-error state: the newest node's
+        marginal, or the stationary ``diag(rho^2)`` before the first one."""
+        cov = self._graph().newest_cov
+        P_w = cov.wb.get(j) if cov is not None else None
+        return P_w if P_w is not None else np.diag(self.options.vision_bias_rho ** 2)
+
+    def _vision_error_split(self, rec: VisionFix, cov: np.ndarray) -> tuple[int, np.ndarray, np.ndarray]:
+        """(camera number j, ``L`` with ``L L^T = cov``, white covariance
+        ``L (I - diag(rho^2)) L^T``) of the vision-error state (``FusionOptions.vision_bias``):
+        the fix's total covariance stays ``cov``."""
+        L_fix = np.linalg.cholesky(cov)
+        white = (L_fix * (1.0 - self.options.vision_bias_rho ** 2)) @ L_fix.T
+        return self._camera_index[rec.camera], L_fix, 0.5 * (white + white.T)
 
     def _ils_pose_model(self, ils: Any, model: Callable, with_bias: bool) -> PoseModel:
         """``h = ddm(antenna) [+ b]`` with ``b`` the beam's slow error state (``with_bias``)."""
@@ -728,6 +742,18 @@ class NavigationFilter:
                                   {"c": prior})
                 return build_corrected
 
+            if self.options.vision_bias_states:  # e(X) + L w on the fix's node (module docstring)
+                j, L_fix, white = self._vision_error_split(rec, cov)
+
+                def build_w(node: Node, v: NodeValue) -> _Model:
+                    e, J = vision_pose_residual(v.pose, T_CtoB, self.R_NtoR, T_meas)
+                    f = vision_pose_factor(X(node.index), R_BtoC, p_CinB, self.R_NtoR, R_CtoR,
+                                           rec.p_CinR_m, white, robust=robust, threshold=opt.robust_threshold,
+                                           error_state=(W(node.index, j), L_fix))
+                    return _Model(-(np.asarray(e) + L_fix @ v.wb.get(j, _ZERO6)), {"x": J, "w": L_fix},
+                                  white, f, {"w": self._vision_error_cov(j)})
+                return build_w
+
             def build(node: Node, v: NodeValue) -> _Model:
                 e, J = vision_pose_residual(v.pose, T_CtoB, self.R_NtoR, T_meas)
                 f = vision_pose_prior_factor(X(node.index), R_BtoC, p_CinB, self.R_NtoR, R_CtoR,
@@ -738,6 +764,9 @@ class NavigationFilter:
         K = np.asarray(self.cameras[rec.camera].intrinsics.K, float)
         z = np.asarray(rec.uv_key_px, float).ravel()
         pts = self.key_points_inR
+        with_w = self.options.vision_bias_states
+        if with_w:  # h(X) + L w on the fix's node (module docstring)
+            j, L_fix, white = self._vision_error_split(rec, cov_k)
 
         def build_key(node: Node, v: NodeValue) -> _Model:
             R, p = v.pose.rotation().matrix(), np.asarray(v.pose.translation())
@@ -745,6 +774,12 @@ class NavigationFilter:
                 h, J = key_features_model(K, R, p, R_BtoC, p_CinB, self.R_NtoR, pts)
             except PointBehindCameraError as exc:
                 raise MeasurementError(Reason.BAD_VALUE, f"at the estimate: {exc}") from None
+            if with_w:
+                f = key_features_factor(X(node.index), K, R_BtoC, p_CinB, self.R_NtoR, pts,
+                                        rec.uv_key_px, white, robust=robust, threshold=opt.robust_threshold,
+                                        error_state=(W(node.index, j), L_fix))
+                return _Model(z - h - L_fix @ v.wb.get(j, _ZERO6), {"x": J, "w": L_fix}, white, f,
+                              {"w": self._vision_error_cov(j)})
             f = key_features_factor(X(node.index), K, R_BtoC, p_CinB, self.R_NtoR, pts,
                                     rec.uv_key_px, cov_k, robust=robust, threshold=opt.robust_threshold)
             return _Model(z - h, {"x": J}, cov_k, f)
@@ -917,9 +952,7 @@ class NavigationFilter:
             jac[kind] = J_b
         if kind == "w":
             bias_key: int | None = W(i, m.camera_j)
-            cov = g.newest_cov
-            P_w = cov.wb.get(m.camera_j) if cov is not None else None
-            extra = {"w": P_w if P_w is not None else self.options.vision_bias_fraction ** 2 * np.eye(6)}
+            extra = {"w": self._vision_error_cov(m.camera_j)}
         else:
             bias_key = {"z": Z, "l": L, "e": E, "g": G, None: lambda _: None}[kind](i)
             extra = {}
@@ -1112,7 +1145,7 @@ class NavigationFilter:
                               np.diag(self.options.gnss_bias_sigma_m ** 2),
                               np.diag([self.options.ils_bias_sigma_loc_ddm ** 2,
                                        self.options.ils_bias_sigma_gs_ddm ** 2]),
-                              {j: self.options.vision_bias_fraction ** 2 * np.eye(6)
+                              {j: np.diag(self.options.vision_bias_rho ** 2)
                                for j in self._camera_index.values()})
 
     def _body_pose(self, rec: VisionFix) -> gtsam.Pose3:

@@ -16,11 +16,11 @@ Factors between consecutive nodes a -> b (one :class:`fusion.timeline.Interval`)
   time tau as a random walk ``g_b = g_a + w, w ~ N(0, 2 sigma^2 (t_b - t_a) / tau)``;
 * with ``FusionOptions.ils_bias`` (and predicted ILS attachment), the same for the localizer and
   glide-slope beam errors ``L(k)``, ``E(k)`` (Vector1, DDM);
-* with ``FusionOptions.vision_bias`` (and predicted vision attachment), per camera ``j`` the
+* with ``FusionOptions.vision_bias`` (either vision attachment), per camera ``j`` the
   detector's slowly varying error ``W(k, j)`` (Vector6, in units of the fix's own standard
   deviations: the fix model is ``h(X) + L w``, ``L L^T`` the fix covariance), a Gauss-Markov
-  process of std ``rho`` (``vision_bias_fraction``) and time constant tau as a random walk
-  ``w_b = w_a + n, n ~ N(0, 2 rho^2 (t_b - t_a) / tau I)``.
+  process of std ``rho_k`` per component (``vision_bias_fraction``) and time constant tau as a random walk
+  ``w_b = w_a + n, n ~ N(0, 2 diag(rho^2) (t_b - t_a) / tau)``.
 
 so every inserted value has a factor. Measurement factors come from ``fusion.factors``; the
 predicted scalar measurements (``fusion.predicted.PredictedTerm``) queued for one update are
@@ -678,11 +678,11 @@ class SmootherGraph:
             self.batch.priors += [
                 gtsam.PriorFactorVector(L(i), value.ilsb[:1], N(cov.ilsb[:1, :1])),
                 gtsam.PriorFactorVector(E(i), value.ilsb[1:], N(cov.ilsb[1:, 1:]))]
-        rho2 = self.options.vision_bias_fraction ** 2
+        stationary = np.diag(self.options.vision_bias_rho ** 2)
         for j in self.bias_cameras:
             self.batch.priors.append(gtsam.PriorFactorVector(
                 W(i, j), np.asarray(value.wb.get(j, np.zeros(6)), float),
-                N(cov.wb.get(j, rho2 * np.eye(6)))))
+                N(cov.wb.get(j, stationary))))
 
     def ensure_correction(self, j: int, prior_cov: np.ndarray) -> None:
         """Add the mount-correction state of camera ``j`` (identity, prior ``prior_cov``)."""
@@ -823,7 +823,7 @@ class SmootherGraph:
         with_ils = self.options.ils_bias_states
         cams = self.bias_cameras
         per_iv = 2 + int(with_g) + 2 * int(with_ils) + len(cams)
-        w_rate = self.options.vision_bias_fraction * np.sqrt(2.0 / self.options.vision_bias_tau_s)
+        w_rate = self.options.vision_bias_rho * np.sqrt(2.0 / self.options.vision_bias_tau_s)
         g_rate = self.options.gnss_bias_sigma_m * np.sqrt(2.0 / self.options.gnss_bias_tau_s)
         o = self.options
         l_rate = np.array([o.ils_bias_sigma_loc_ddm, o.ils_bias_sigma_gs_ddm]) * np.sqrt(2.0 / o.ils_bias_tau_s)
@@ -883,7 +883,7 @@ class SmootherGraph:
             for j in cams:
                 graph.add(gtsam.BetweenFactorVector(
                     W(a.index, j), W(c.index, j), np.zeros(6),
-                    gtsam.noiseModel.Isotropic.Sigma(6, max(w_rate * np.sqrt(dt), 1e-9))))
+                    gtsam.noiseModel.Diagonal.Sigmas(np.maximum(w_rate * np.sqrt(dt), 1e-9))))
         freeze = self.converged
         from_gate = freeze and self.options.linearize_from_gate
         lin_values = gtsam.Values()  # the linearisation point of the frozen factors

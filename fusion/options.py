@@ -23,13 +23,14 @@ import enum
 import math
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 import pydantic
 
 from datasets import config
 from datasets.errors import ConfigError
 from datasets.sensors.imu import IMU_GRADES
+from datasets.sensors.vision import POSE_ERROR_CORRELATED_FRACTION
 
 NS = 1_000_000_000
 
@@ -39,6 +40,20 @@ class VisionCoupling(enum.Enum):
 
     POSE = "pose"  #: the 6D camera pose in R with the detector's covariance (loose coupling)
     KEY_FEATURES = "key-features"  #: the three key image features (tight coupling, seed 000 §2)
+
+
+#: default ``vision_bias_fraction`` per coupling: the correlated share of the detector's error
+#: per whitened component (each conditioned on the ones before it), measured on its fixes over
+#: three approaches with their own ground texture and checked on four others (docs/fusion.md,
+#: "Vision-error state"). Pose (rot x, y, z, trans x, y, z in C): camera pitch and roll carry
+#: it (``datasets.sensors.vision.POSE_ERROR_CORRELATED_FRACTION``, the simulator's default);
+#: key features (u_L, v_L, u_R, v_R, u_V, v_V): the right corner's and the vanishing point's v
+#: given the others, E[w(t) w(t + 1..3 s)] 0.12-0.16 and 0.30-0.32. The other components are
+#: near white. The time constant is ``vision_bias_tau_s`` (10 s).
+VISION_BIAS_FRACTION = {
+    VisionCoupling.POSE: POSE_ERROR_CORRELATED_FRACTION,
+    VisionCoupling.KEY_FEATURES: (0.05, 0.05, 0.05, 0.35, 0.05, 0.55),
+}
 
 
 class Attachment(enum.Enum):
@@ -270,12 +285,19 @@ class FusionOptions:
         vision_bias: model the detector's slowly varying error (bar heights and corners
             sub-pixel, correlated over seconds) as a state per node and camera (``W(k, j)``,
             ``fusion.graph``): with ``L L^T = P`` the fix's covariance, the fix model is
-            ``h(X) + L w`` and the white part ``(1 - rho^2) P``; ``w`` is Gauss-Markov of std
-            ``rho`` per component (dimensionless: the fix's own sigmas) as a random walk
-            ``w_b = w_a + n, n ~ N(0, 2 rho^2 (t_b - t_a) / tau I)``. Needs
-            ``vision_attachment = predict``.
+            ``h(X) + L w`` and the white part ``L (I - diag(rho^2)) L^T``; ``w`` is
+            Gauss-Markov of std ``rho_k`` per component (dimensionless: the fix's own sigmas)
+            as a random walk ``w_b = w_a + n, n ~ N(0, 2 diag(rho^2) (t_b - t_a) / tau)``. With either vision
+            attachment (split: ``w`` of the fix's own node); not used with
+            ``camera_extrinsic_correction`` in pose coupling (the mount correction, a
+            constant pose error, takes its place there). On by default.
         vision_bias_fraction: ``rho``, the correlated share of the fix's standard deviation
-            (``rho^2`` of its variance), in (0, 1).
+            (``rho^2`` of its variance), in (0, 1): one value for all six components, or six
+            (per whitened component, in the order of the fix's covariance: pose ``[rot x, y, z,
+            trans x, y, z]`` in C, each conditioned on the ones before it (Cholesky);
+            key features ``[u_L, v_L, u_R, v_R, u_V, v_V]``). The white part is then
+            ``L (I - diag(rho^2)) L^T``. None (default): the coupling's measured
+            :data:`VISION_BIAS_FRACTION`.
         vision_bias_tau_s: its correlation time, s.
         camera_extrinsic_correction: estimate a correction ``dT`` of each camera's mount as a
             state (``C(j)``, Pose3, right perturbation: ``T_CtoB' = T_CtoB dT``, prior identity),
@@ -359,8 +381,8 @@ class FusionOptions:
     ils_bias_sigma_loc_ddm: float = 0.001
     ils_bias_sigma_gs_ddm: float = 0.0015
     ils_bias_tau_s: float = 30.0
-    vision_bias: bool = False
-    vision_bias_fraction: float = 0.7
+    vision_bias: bool = True
+    vision_bias_fraction: float | tuple[float, ...] | None = None
     vision_bias_tau_s: float = 10.0
     camera_extrinsic_correction: bool = False
     extrinsic_rotation_sigma_deg: float = 1.0
@@ -396,7 +418,15 @@ class FusionOptions:
             raise ValueError("node_spacing_s must be within [0.005 s, lag_s / 2]")
         if not 0.001 <= self.update_period_s <= self.lag_s / 4:
             raise ValueError("update_period_s must be within [0.001 s, lag_s / 4]")
-        if not 0.0 < self.vision_bias_fraction < 1.0:
+        rho = self.vision_bias_fraction  # None stays None (the coupling's default, even after replace())
+        if rho is None:
+            rho = VISION_BIAS_FRACTION[self.vision_coupling]
+        elif not isinstance(rho, (int, float)):
+            rho = tuple(float(r) for r in rho)
+            object.__setattr__(self, "vision_bias_fraction", rho)
+            if len(rho) != 6:
+                raise ValueError(f"vision_bias_fraction must be one value or six, got {len(rho)}")
+        if not all(0.0 < r < 1.0 for r in (rho if isinstance(rho, tuple) else (float(rho),))):
             raise ValueError("vision_bias_fraction must be within (0, 1)")
         if self.smoothed_covariance_period_s < 0:
             raise ValueError("smoothed_covariance_period_s must be >= 0")
@@ -439,9 +469,21 @@ class FusionOptions:
                          and self.vision_coupling is VisionCoupling.POSE))
 
     @property
+    def vision_bias_rho(self) -> "np.ndarray":
+        """``vision_bias_fraction`` as six values (whitened fix components; None: the
+        coupling's default :data:`VISION_BIAS_FRACTION`)."""
+        import numpy as np
+        rho = self.vision_bias_fraction
+        if rho is None:
+            rho = VISION_BIAS_FRACTION[self.vision_coupling]
+        return np.broadcast_to(np.asarray(rho, float), (6,)).copy()
+
+    @property
     def vision_bias_states(self) -> bool:
-        """Vision-error states are in the graph (``vision_bias`` with predicted vision)."""
-        return self.vision_bias and self.vision_predicted
+        """Vision-error states are in the graph (``vision_bias``, unless the camera-mount
+        correction of the pose coupling takes its place)."""
+        return self.vision_bias and not (self.camera_extrinsic_correction
+                                         and self.vision_coupling is VisionCoupling.POSE)
 
     @property
     def lag_ns(self) -> int:
@@ -544,8 +586,10 @@ class _Fusion(config.Schema):
     ils_bias_sigma_loc_ddm: float = pydantic.Field(0.001, gt=0, le=1, allow_inf_nan=False)
     ils_bias_sigma_gs_ddm: float = pydantic.Field(0.0015, gt=0, le=1, allow_inf_nan=False)
     ils_bias_tau_s: float = pydantic.Field(30.0, gt=0, le=1e6, allow_inf_nan=False)
-    vision_bias: bool = False
-    vision_bias_fraction: float = pydantic.Field(0.7, gt=0, lt=1, allow_inf_nan=False)
+    vision_bias: bool = True
+    vision_bias_fraction: (Annotated[float, pydantic.Field(gt=0, lt=1, allow_inf_nan=False)]
+                           | Annotated[list[Annotated[float, pydantic.Field(gt=0, lt=1, allow_inf_nan=False)]],
+                                       pydantic.Field(min_length=6, max_length=6)] | None) = None
     vision_bias_tau_s: float = pydantic.Field(10.0, gt=0, le=1e6, allow_inf_nan=False)
     camera_extrinsic_correction: bool = False
     extrinsic_rotation_sigma_deg: float = pydantic.Field(1.0, gt=0, le=90, allow_inf_nan=False)

@@ -86,27 +86,32 @@ def test_noiseless_run_gives_the_truth_back(noiseless):
 def test_timeline_mirrors_the_smoother_window(noiseless):
     """The nodes the timeline keeps are exactly the keys GTSAM still holds, and the window stays
     bounded (lag + marginalisation block), so memory is flat over any replay length."""
-    from fusion.graph import B, E, G, L, V, X, Z
+    from fusion.graph import B, E, G, L, V, W, X, Z
 
     res, f, _ = noiseless
     keys = set(f.graph.smoother.timestamps())
     nodes = [n for n in f.timeline.nodes if n.committed]
-    assert f.options.gnss_bias and f.options.ils_bias_states  # the defaults
-    assert keys == {k(n.index) for n in nodes for k in (X, V, B, Z, G, L, E)}
+    assert f.options.gnss_bias and f.options.ils_bias_states and f.options.vision_bias_states  # the defaults
+    cams = range(len(res.scenario.cameras))
+    assert keys == ({k(n.index) for n in nodes for k in (X, V, B, Z, G, L, E)}
+                    | {W(n.index, j) for n in nodes for j in cams})
     span_s = (nodes[-1].t_ns - nodes[0].t_ns) / NS
     assert f.options.lag_s <= span_s <= f.options.smoother_lag_s
     assert len(f.timeline.imu) <= 200 * (f.options.smoother_lag_s + 0.2)
 
 
-def test_vision_bias_state_keeps_the_noiseless_run_exact():
-    """``vision_bias`` (with predicted vision): a state W(k, camera) on every node (in the
-    window like the others); on noiseless data it stays at zero and the estimate is still the
-    truth, also with the vision fixes attached through the IMU increment."""
+@pytest.mark.parametrize("attachment", ["split", "predict"])
+def test_vision_bias_state_keeps_the_noiseless_run_exact(attachment):
+    """``vision_bias``: a state W(k, camera) on every node (in the window like the others); on
+    noiseless data it stays at zero and the estimate is still the truth, with the fixes on
+    their own nodes (split) or attached through the IMU increment (predict). (Pose coupling:
+    with key features this run is not exact with or without the state, 0.043 / 0.051 m split,
+    0.112 / 0.116 m predict, decaying from the vision-only start.)"""
     from fusion.graph import W
     from fusion.options import Attachment
 
     res = simulate(_scenario(300.0, noise=False))
-    f, outs = _run(res, FusionOptions(vision_bias=True, vision_attachment=Attachment.PREDICT))
+    f, outs = _run(res, FusionOptions(vision_bias=True, vision_attachment=Attachment(attachment)))
     keys = set(f.graph.smoother.timestamps())
     nodes = [n for n in f.timeline.nodes if n.committed]
     assert {W(n.index, 0) for n in nodes} <= keys
@@ -207,6 +212,28 @@ def test_shuffled_arrival_with_split_attachments_removes_and_splits_committed_in
     assert dp < 1e-3 and dth < 0.01, (dp, dth)
     assert f.graph.removed_factors > 0  # late measurements split intervals already in GTSAM
     assert ref_f.graph.removed_factors < f.graph.removed_factors
+
+
+def test_shuffled_arrival_with_the_vision_error_state_on_split_nodes():
+    """``vision_bias`` with split vision: a late fix makes its node inside a committed interval,
+    whose IMU, bias and W(k) random-walk factors are removed and replaced by the two halves';
+    the estimate (and every node's W) still agrees with the in-order run."""
+    from fusion.graph import W
+
+    opts = FusionOptions(vision_bias=True, vision_bias_fraction=0.3, vision_bias_tau_s=10.0)
+    res = _noisy_short()[0]
+    ref_f, ref_outs = _run(res, opts)
+    ref_f, f, _, dp, dth = _shuffled_case(5, opts, (res, ref_f, ref_outs))
+    assert dp < 1e-3 and dth < 0.01, (dp, dth)
+    assert f.graph.removed_factors > ref_f.graph.removed_factors
+    nodes = [n for n in ref_f.timeline.nodes if n.committed]
+    by_t = {n.t_ns: n for n in f.timeline.nodes if n.committed}
+    assert {W(n.index, 0) for n in nodes} <= set(ref_f.graph.smoother.timestamps())
+    dw = max(float(np.abs(ref_f.graph.value(n).wb[0] - f.graph.value(by_t[n.t_ns]).wb[0]).max())
+             for n in nodes)
+    # whitened units: a hundredth of the fix's own sigma (the 1 mm above is ~0.02 of a 5 cm
+    # fix sigma at 200 m); measured 1.1e-3 with this seed
+    assert dw < 0.01, dw
 
 
 def test_bad_input_is_rejected_counted_and_logged(noisy_short, caplog):
@@ -463,9 +490,16 @@ def test_options_from_toml(tmp_path):
     assert o.vision_bias_states and (o.vision_bias_fraction, o.vision_bias_tau_s) == (0.3, 20.0)
     assert not o.linearize_once and o.linearize_once_rotation_sigma_deg == 2.0
     assert not o.linearize_from_gate and FusionOptions().linearize_from_gate
+    per = tmp_path / "per_component.toml"
+    per.write_text("vision_bias = true\nvision_bias_fraction = [0.7, 0.2, 0.4, 0.1, 0.2, 0.2]\n")
+    o = load_fusion_options(per)
+    assert o.vision_bias_fraction == (0.7, 0.2, 0.4, 0.1, 0.2, 0.2)
+    np.testing.assert_array_equal(o.vision_bias_rho, [0.7, 0.2, 0.4, 0.1, 0.2, 0.2])
     for text, key in (("lagg_s = 1\n", "lagg_s"), ("[baro]\ngate_sigma = -1\n", "baro.gate_sigma"),
                       ("node_spacing_s = 1.5\n", "node_spacing_s"), ('[imu]\ngrade = "magic"\n', "imu.grade"),
                       ("vision_bias_fraction = 1.0\n", "vision_bias_fraction"),
+                      ("vision_bias_fraction = [0.3, 0.3]\n", "vision_bias_fraction"),
+                      ("vision_bias_fraction = [0.3, 0.3, 0.3, 0.3, 0.3, 1.5]\n", "vision_bias_fraction"),
                       ('gnss_attachment = "glue"\n', "gnss_attachment")):
         bad = tmp_path / "bad.toml"
         bad.write_text(text)

@@ -24,6 +24,9 @@ from fusion.factors.vision import BEHIND_CAMERA_RESIDUAL_PX
 from fusion.noise import RobustKernel, noise_model
 
 X, V, Z, BIAS = gtsam.symbol("x", 0), gtsam.symbol("v", 0), gtsam.symbol("z", 0), gtsam.symbol("b", 0)
+W = gtsam.symbol("w", 0)
+#: a fixed lower-triangular L (the detector-error state's L L^T = P): dr/dw = L
+L_W = np.tril(np.arange(1.0, 37.0).reshape(6, 6) / 10.0) + np.eye(6)
 
 SCENARIO = load_scenario("septfonds-wide")
 RUNWAY = SCENARIO.runway
@@ -64,6 +67,11 @@ BUILDERS = {
     "key_features": lambda s, rng: key_features_factor(X, K, R_BtoC, p_CinB, R_NtoR, KEY_inR,
                                                       rng.normal(size=(3, 2)) * 100 + 500,
                                                       _identity(6)),
+    "vision_pose_error_state": lambda s, rng: vision_pose_factor(
+        X, R_BtoC, p_CinB, R_NtoR, *_rand_pose_meas(rng), _identity(6), error_state=(W, L_W)),
+    "key_features_error_state": lambda s, rng: key_features_factor(
+        X, K, R_BtoC, p_CinB, R_NtoR, KEY_inR, rng.normal(size=(3, 2)) * 100 + 500, _identity(6),
+        error_state=(W, L_W)),
 }
 
 
@@ -72,6 +80,7 @@ def _values(pose: gtsam.Pose3, v: np.ndarray, b: float) -> gtsam.Values:
     vals.insert(X, pose)
     vals.insert(V, v)
     vals.insert(Z, np.array([b]))
+    vals.insert(W, np.linspace(-1.5, 2.0, 6) * b)  # the detector-error state (whitened units)
     return vals
 
 
@@ -82,6 +91,30 @@ def _perturbed(vals: gtsam.Values, key: int, delta: np.ndarray) -> gtsam.Values:
     else:
         out.update(key, vals.atVector(key) + delta)
     return out
+
+
+def test_the_detector_error_state_adds_L_w_to_the_residual():
+    """``error_state = (w, L)``: r(X, w) = r(X) + L w exactly, for both vision couplings, and
+    a bad L is refused."""
+    pose, v, b, rng = _state((600.0, 3.0, 0.1, 0.05, 0.02, -0.01, 7))
+    vals = _values(pose, v, b)
+    w = vals.atVector(W)
+    R_meas, p_meas = _rand_pose_meas(rng)
+    z = rng.normal(size=(3, 2)) * 100 + 500
+    pairs = [(vision_pose_factor(X, R_BtoC, p_CinB, R_NtoR, R_meas, p_meas, _identity(6)),
+              vision_pose_factor(X, R_BtoC, p_CinB, R_NtoR, R_meas, p_meas, _identity(6),
+                                 error_state=(W, L_W))),
+             (key_features_factor(X, K, R_BtoC, p_CinB, R_NtoR, KEY_inR, z, _identity(6)),
+              key_features_factor(X, K, R_BtoC, p_CinB, R_NtoR, KEY_inR, z, _identity(6),
+                                  error_state=(W, L_W)))]
+    for plain, biased in pairs:
+        assert list(biased.keys()) == [X, W]
+        np.testing.assert_allclose(biased.unwhitenedError(vals),
+                                   plain.unwhitenedError(vals) + L_W @ w, rtol=0, atol=1e-9)
+    for bad in (np.eye(5), np.full((6, 6), np.nan)):
+        with pytest.raises(ValueError, match="error_state matrix L"):
+            vision_pose_factor(X, R_BtoC, p_CinB, R_NtoR, R_meas, p_meas, _identity(6),
+                               error_state=(W, bad))
 
 
 def _numerical_jacobian(factor, vals: gtsam.Values, eps: float = 1e-6) -> np.ndarray:

@@ -171,17 +171,56 @@ def test_imu_noise_matches_grade(noisy):
     np.testing.assert_allclose((w - bw).std(axis=0), g.gyro_noise_density * np.sqrt(rate), rtol=0.05)
 
 
-def test_vision_fixes_are_consistent_nees(noisy):
-    frame = noisy.scenario.runway.frame
-    tr = noisy.trajectory
-    cam = noisy.scenario.cameras[0].camera
-    nees, nis = [], []
-    for v in noisy.of_type(VisionFix):
+def _with_camera(sc, **changes):
+    return replace(sc, cameras=tuple(replace(c, **changes) for c in sc.cameras))
+
+
+def _pose_errors(res):
+    """(t_s, pose error in the tangent of the true camera pose (rot, trans in C), fix, true
+    R_CtoR, true p_CinR_m) per fix."""
+    frame, tr = res.scenario.runway.frame, res.trajectory
+    cam = res.scenario.cameras[0].camera
+    out = []
+    for v in res.of_type(VisionFix):
         s = tr.state_at(v.t_ns)
         R_true = frame.R_NtoR @ s.R_BtoN @ cam.extrinsics.R_BtoC.T
         p_true = frame.ned_to_runway(s.p_BinN_m + s.R_BtoN @ cam.extrinsics.p_CinB_m)
         R_m = R_from_quat_wxyz(v.q_CtoR_wxyz)
         e = np.concatenate([so3_log(R_true.T @ R_m), R_true.T @ (v.p_CinR_m - p_true)])
+        out.append((v.t_ns / NS, e, v, R_true, p_true))
+    return out
+
+
+def _whitened_errors(res):
+    rows = _pose_errors(res)
+    t = np.array([r[0] for r in rows])
+    w = np.array([np.linalg.solve(np.linalg.cholesky(r[2].cov_pose), r[1]) for r in rows])
+    lag = np.isclose(t[1:] - t[:-1], 0.1, atol=1e-3)  # consecutive fixes 0.1 s apart
+    return w, np.mean(w[1:][lag] * w[:-1][lag], axis=0)
+
+
+@pytest.mark.parametrize("rho0", [0.8, 0.0])
+def test_vision_fix_errors_are_correlated_as_configured(rho0):
+    """``correlated_fraction``: the whitened pose error ``L^-1 d`` (``L L^T = cov_pose``) keeps
+    unit variance per component, and its correlation over consecutive fixes is
+    ``rho_k^2 exp(-dt / tau)`` (a short tau here, for many independent stretches in one
+    approach; on seeds 11-14: 0.48-0.67 for the expected 0.52, |.| < 0.1 where rho is 0)."""
+    sc = _with_camera(load_scenario("septfonds-narrow"), correlated_fraction=(rho0, 0, 0, 0, 0, 0),
+                      correlated_tau_s=0.5)
+    w, prod = _whitened_errors(simulate(sc, seed=11))
+    assert len(w) > 250
+    assert np.all(np.abs(np.mean(w * w, axis=0) - 1.0) < 0.3), np.mean(w * w, axis=0)
+    assert abs(prod[0] - rho0 ** 2 * np.exp(-0.1 / 0.5)) < 0.2, prod
+    assert np.all(np.abs(prod[1:]) < 0.15), prod  # the white components
+
+
+def test_vision_fixes_are_consistent_nees(noisy):
+    # white fixes (correlated_fraction 0): the mean of n independent chi-square(6) NEES; with
+    # the default correlated share the fixes of one approach are not independent samples
+    noisy = simulate(_with_camera(noisy.scenario, correlated_fraction=0.0), seed=7)
+    cam = noisy.scenario.cameras[0].camera
+    nees, nis = [], []
+    for _, e, v, R_true, p_true in _pose_errors(noisy):
         nees.append(e @ np.linalg.solve(v.cov_pose, e))
         K = cam.intrinsics.K
         W = noisy.scenario.runway.marker.runway_width_m
@@ -287,6 +326,10 @@ BAD = {
     "dup camera": ("[[camera]]\nmodel='c2land'\n[[camera]]\nmodel='c2land'\n", "camera[1].name", "duplicate"),
     "nan": ("[wind]\nnorth_mps = nan\n", "wind.north_mps", ""),
     "camera file": ("[[camera]]\nmodel = 'missing.toml'\n", "camera[0].model", "missing.toml"),
+    "correlated share": ("[[camera]]\nmodel='c2land'\ncorrelated_fraction = [0.7, 0.1]\n",
+                         "camera[0].correlated_fraction", ""),
+    "correlated share 1": ("[[camera]]\nmodel='c2land'\ncorrelated_fraction = 1.0\n",
+                           "camera[0].correlated_fraction", ""),
 }
 
 

@@ -29,6 +29,16 @@ from datasets.sensors import SensorContext
 from datasets.trajectory import NS
 
 _EPS = 1e-6
+#: the share of each whitened pose-error component (rot x, y, z, trans x, y, z in C, each
+#: conditioned on the ones before it) correlated from frame to frame, as the marker detector
+#: shows it on rendered approaches (docs/fusion.md "Vision-error state": E[w(t) w(t + s)] on
+#: three approaches of their own ground texture, 0.27 / 0.31 / 0.14 at 1 / 3 / 10 s in camera
+#: pitch, 0.14 / 0.17 / -0.05 in roll, |.| <= 0.08 elsewhere); with
+#: :data:`POSE_ERROR_CORRELATED_TAU_S` the simulator's default and the fusion's pose-coupling
+#: default
+POSE_ERROR_CORRELATED_FRACTION = (0.55, 0.05, 0.3, 0.05, 0.05, 0.05)
+#: its time constant, s
+POSE_ERROR_CORRELATED_TAU_S = 10.0
 
 
 @dataclass(frozen=True)
@@ -50,6 +60,16 @@ class CameraOptions:
             long. The default 5 px puts first detection near 450 m with the SZTAKI wide and
             760 m with the narrow camera on the Septfonds marker (the seed saw 470 m and 550 m).
         max_range_m: no detection beyond this camera-to-marker distance.
+        correlated_fraction: the share ``rho_k`` of each whitened pose-error component that
+            is correlated from frame to frame (one value, or six in the order of ``cov_pose``:
+            rot x, y, z, trans x, y, z in C, each conditioned on the ones before it). The
+            fix's pose error is ``d = L (sqrt(1 - rho^2) n + w)`` with ``L L^T = cov_pose``,
+            ``n`` white and ``w`` a first-order Gauss-Markov vector of std ``rho`` and time
+            constant ``correlated_tau_s``, so each fix's error still has the reported
+            covariance. The default is what the marker detector shows on rendered approaches
+            (the same ground texture under the same bars, frame after frame; docs/fusion.md,
+            "Vision-error state"): camera pitch and roll carry it. 0 gives white fixes.
+        correlated_tau_s: time constant of ``w``, s.
     """
 
     camera: object
@@ -63,12 +83,23 @@ class CameraOptions:
     min_bar_width_px: float = 2.0
     min_bar_length_px: float = 5.0
     max_range_m: float = 3000.0
+    correlated_fraction: float | tuple[float, ...] = POSE_ERROR_CORRELATED_FRACTION
+    correlated_tau_s: float = POSE_ERROR_CORRELATED_TAU_S
 
     def __post_init__(self) -> None:
         if not 0.1 <= self.rate_hz <= 100:
             raise ValueError("camera rate_hz must be within [0.1, 100]")
         if self.processing_delay_ms < 0 or self.jitter_ms < 0 or self.pixel_sigma_px <= 0:
             raise ValueError("camera delays must be >= 0 and pixel_sigma_px > 0")
+        rho = self.correlated_fraction
+        if not isinstance(rho, (int, float)):
+            rho = tuple(float(r) for r in rho)
+            object.__setattr__(self, "correlated_fraction", rho)
+        vals = rho if isinstance(rho, tuple) else (float(rho),)
+        if len(vals) not in (1, 6) or not all(0.0 <= r < 1.0 for r in vals):
+            raise ValueError("camera correlated_fraction must be one value or six, each within [0, 1)")
+        if not self.correlated_tau_s > 0:
+            raise ValueError("camera correlated_tau_s must be > 0")
 
 
 @dataclass(frozen=True)
@@ -178,6 +209,10 @@ def simulate(
     fixes: list[VisionFix] = []
     frames: list[CameraFrame] = []
     sigma = opt.pixel_sigma_px
+    rho = np.broadcast_to(np.asarray(opt.correlated_fraction, dtype=float), (6,))
+    white = np.sqrt(1.0 - rho * rho)
+    w = rho * rng.standard_normal(6) if ctx.noise else np.zeros(6)  # stationary start
+    t_w = None  # time of the last fix (the Gauss-Markov state's)
     for frame_id, t in enumerate(ctx.sample_times(opt.rate_hz, int(opt.phase_ms * 1e6))):
         t = int(t)
         exp = CameraExposure(t, t + int(opt.announce_delay_ms * 1e6), cam.name, frame_id,
@@ -211,7 +246,11 @@ def simulate(
         P = sigma * sigma * np.linalg.inv(info)
         P = 0.5 * (P + P.T)
         if ctx.noise:
-            d = np.linalg.cholesky(P + 1e-18 * np.eye(6)) @ rng.standard_normal(6)
+            if t_w is not None:
+                a = np.exp(-(t - t_w) / 1e9 / opt.correlated_tau_s)
+                w = a * w + np.sqrt(1.0 - a * a) * rho * rng.standard_normal(6)
+            t_w = t
+            d = np.linalg.cholesky(P + 1e-18 * np.eye(6)) @ (white * rng.standard_normal(6) + w)
             R_m, p_m = _retract(R, p, d)
             corners_m = uv + rng.standard_normal(uv.shape) * sigma
             delay = opt.processing_delay_ms + rng.standard_normal() * opt.jitter_ms

@@ -32,6 +32,12 @@ Residual ``h(X) - z`` with covariance ``VisionFix.cov_key`` (px^2). Jacobians::
     dq_i/dxi = R_BtoC [skew(q_i^B), -I],  q_i^B = R_BtoN^T (R_NtoR^T P_i - p_BinN)
     dq_V/dxi = R_BtoC [skew(q_V^B), 0],   q_V^B = R_BtoN^T R_NtoR^T d
 
+**Detector-error state.** With ``error_state = (w_key, L)`` either factor becomes
+``r(X, w) = r(X) + L w`` (``w`` a Vector6 key, ``L`` a fixed 6 x 6 matrix; ``dr/dw = L``): the
+slowly varying part of the detector's error (``FusionOptions.vision_bias``, ``fusion.graph``
+``W(k, j)``, in units of the fix's own standard deviations with ``L L^T = P``); the covariance
+given is then the white part only.
+
 **Points behind the camera.** :func:`key_features_model` raises :class:`PointBehindCameraError`
 (a ValueError) when a corner has depth ``q_z < MIN_DEPTH_M`` or the vanishing direction has
 ``q_V,z / |q_V| < MIN_DIRECTION_Z`` (the caller, e.g. the EKF, rejects the fix). Inside an
@@ -173,14 +179,30 @@ def vision_pose_factor(
     x_key: int, R_BtoC: ArrayLike, p_CinB_m: ArrayLike, R_NtoR: ArrayLike,
     R_CtoR_meas: ArrayLike, p_CinR_meas: ArrayLike, cov_pose_6x6: ArrayLike,
     *, robust: RobustKernel = RobustKernel.NONE, threshold: float = DEFAULT_HUBER_THRESHOLD,
+    error_state: tuple[int, ArrayLike] | None = None,
 ) -> gtsam.NonlinearFactor:
     """Measured camera pose in R as a constraint on body pose ``x_key`` (see module docstring).
 
+    With ``error_state = (w_key, L)`` the residual is ``e(X) + L w`` (module docstring,
+    "Detector-error state") and ``cov_pose_6x6`` is its white part.
+
     Raises:
-        ValueError: NaN measurement, non-rotation matrices, singular covariance.
+        ValueError: NaN measurement, non-rotation matrices, singular covariance, ``L`` not a
+            finite 6 x 6 matrix.
     """
     R_NR, T_meas, T_CtoB = _pose_inputs(R_BtoC, p_CinB_m, R_NtoR, R_CtoR_meas, p_CinR_meas)
     model = _robust_noise(cov_pose_6x6, "vision cov_pose", robust, threshold)
+    if error_state is not None:
+        w_key, L = error_state[0], _error_state_matrix(error_state[1])
+
+        def error_w(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
+            e, J = vision_pose_residual(values.atPose3(this.keys()[0]), T_CtoB, R_NR, T_meas)
+            if jacobians is not None:
+                jacobians[0] = J
+                jacobians[1] = L
+            return e + L @ values.atVector(this.keys()[1])
+
+        return gtsam.CustomFactor(model, [x_key, w_key], error_w)
 
     def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
         e, J = vision_pose_residual(values.atPose3(this.keys()[0]), T_CtoB, R_NR, T_meas)
@@ -189,6 +211,13 @@ def vision_pose_factor(
         return e
 
     return gtsam.CustomFactor(model, [x_key], error)
+
+
+def _error_state_matrix(L: ArrayLike) -> np.ndarray:
+    L = np.array(L, dtype=float)
+    if L.shape != (6, 6) or not np.all(np.isfinite(L)):
+        raise ValueError(f"error_state matrix L must be a finite 6x6 matrix, got shape {L.shape}")
+    return L
 
 
 def vision_pose_prior_factor(
@@ -227,8 +256,12 @@ def key_features_factor(
     x_key: int, K_3x3: ArrayLike, R_BtoC: ArrayLike, p_CinB_m: ArrayLike, R_NtoR: ArrayLike,
     key_points_inR: ArrayLike, uv_key_px: ArrayLike, cov_key_6x6: ArrayLike,
     *, robust: RobustKernel = RobustKernel.NONE, threshold: float = DEFAULT_HUBER_THRESHOLD,
+    error_state: tuple[int, ArrayLike] | None = None,
 ) -> gtsam.NonlinearFactor:
     """Reprojection of the three key features on body pose ``x_key`` (see module docstring).
+
+    With ``error_state = (w_key, L)`` the residual is ``h(X) - z + L w`` (module docstring,
+    "Detector-error state") and ``cov_key_6x6`` is its white part.
 
     Args:
         K_3x3: pinhole intrinsics (last row (0, 0, 1)), px.
@@ -249,6 +282,7 @@ def key_features_factor(
     pts = vector(key_points_inR, 6, "key_points_inR").reshape(2, 3)
     z = measurement(uv_key_px, 6, "uv_key_px")
     model = _robust_noise(cov_key_6x6, "vision cov_key", robust, threshold)
+    L = None if error_state is None else _error_state_matrix(error_state[1])
 
     def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
         R, p = pose_parts(values.atPose3(this.keys()[0]))
@@ -257,9 +291,16 @@ def key_features_factor(
         except PointBehindCameraError:
             if jacobians is not None:
                 jacobians[0] = np.zeros((6, 6))
+                if L is not None:
+                    jacobians[1] = np.zeros((6, 6))
             return np.full(6, BEHIND_CAMERA_RESIDUAL_PX)
         if jacobians is not None:
             jacobians[0] = J
-        return h - z
+        if L is None:
+            return h - z
+        if jacobians is not None:
+            jacobians[1] = L
+        return h - z + L @ values.atVector(this.keys()[1])
 
-    return gtsam.CustomFactor(model, [x_key], error)
+    keys = [x_key] if error_state is None else [x_key, error_state[0]]
+    return gtsam.CustomFactor(model, keys, error)
