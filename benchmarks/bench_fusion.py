@@ -11,10 +11,12 @@ Baselines in the same run: GTSAM preintegration of the same IMU samples alone, a
 (``fusion.ekf``) on the same records (CPU ratio graph / EKF). The update time is the thread CPU
 time from the batch to the new estimate in the output predictor; the marginalisation of the
 nodes leaving the window (with the covariances they publish, and the newest node's marginal for
-the gates) follows it and is timed on its own. A/B in the same process: the same replay with
-``linearize_from_gate`` off (GTSAM linearises the predicted measurements' Python factors, the
-path before 2026-12-15) and on, interleaved: per variant the replay's process CPU time (best
-of ``AB_PAIRS``) and the updates' thread CPU (total, median, p99; medians over the pairs).
+the gates) follows it and is timed on its own. A/B in the same process (``AB_CASES``), each
+default against the path it replaced, interleaved: ``linearize_from_gate`` off (GTSAM
+linearises the predicted measurements' Python factors, before 2026-12-15) and on, and
+``vision_bias`` off (fixes fused as white noise, before 2026-12-15) and on (the vision-error
+state, 6 more values per node); per variant the replay's process CPU time (best of
+``AB_PAIRS``) and the updates' thread CPU (total, median, p99; medians over the pairs).
 
 **Accuracy.** The built-in ``septfonds-gnss-loss`` (2 km to 50 m, GNSS lost 600 m before the
 threshold): per distance bin the 95th percentile of the altitude and lateral errors of the raw vision
@@ -138,23 +140,40 @@ def _speed() -> None:
     if ekf_cpu is not None:
         print(f"  baseline: EKF (fusion.ekf) on the same records {ekf_cpu:.2f} s CPU "
               f"({flown / ekf_cpu:.1f}x real time; graph/EKF CPU = {cpu / ekf_cpu:.2f})")
-    # A/B: the predicted measurements frozen from the gate's Jacobians (default) against GTSAM
-    # linearising their Python factors (the path before), interleaved so both see the same load
+    # A/B in the same process, interleaved so that both variants see the same load: each
+    # default against the path it replaced
+    for name, before, label_b, label_a in AB_CASES:
+        _ab(name, before, label_b, label_a, sc, res)
+
+
+#: (option, its value before, label before, label of the default): the A/B runs of ``_speed``
+AB_CASES = (
+    ("linearize_from_gate", False, "off (GTSAM linearises)", "on (default)"),
+    ("vision_bias", False, "off (fixes white)", "on (default: W(k) per node)"),
+)
+
+
+def _ab(name: str, before: object, label_b: str, label_a: str, sc, res) -> None:
+    """Replay CPU (best of ``AB_PAIRS``) and update CPU (total, median, p99; medians over the
+    pairs) with option ``name`` at ``before`` and at its default, interleaved."""
+    default = getattr(FusionOptions(), name)
     runs: dict[bool, list[tuple[float, float, float, float]]] = {False: [], True: []}
     for _ in range(AB_PAIRS):
-        for gate in (False, True):
-            c, fab = _replay(replace(FusionOptions(), linearize_from_gate=gate), sc, res)
+        for new in (False, True):
+            c, fab = _replay(replace(FusionOptions(), **{name: default if new else before}), sc, res)
             s = evaluation.latency_summary(fab.update_cpu_ms)
-            runs[gate].append((c, sum(fab.update_cpu_ms) / 1e3, s["median"], s["p99"]))
+            runs[new].append((c, sum(fab.update_cpu_ms) / 1e3, s["median"], s["p99"]))
     fig = {k: (min(r[0] for r in v), *np.median(np.array([r[1:] for r in v]), axis=0)) for k, v in runs.items()}
-    for gate, label in ((False, "off (GTSAM linearises)"), (True, "on (default)          ")):
-        c, tot, med, p99 = fig[gate]
-        print(f"  A/B linearize_from_gate {label}: replay CPU {c:.2f} s best of {AB_PAIRS} "
-              f"({', '.join(f'{r[0]:.2f}' for r in runs[gate])}), update CPU total {tot:.3f} s, "
+    width = max(len(label_b), len(label_a))
+    for new, label in ((False, label_b), (True, label_a)):
+        c, tot, med, p99 = fig[new]
+        print(f"  A/B {name} {label:{width}s}: replay CPU {c:.2f} s best of {AB_PAIRS} "
+              f"({', '.join(f'{r[0]:.2f}' for r in runs[new])}), update CPU total {tot:.3f} s, "
               f"median {med:.2f} ms, p99 {p99:.2f} ms")
-    off, on = fig[False], fig[True]
-    print(f"  A/B ratio off/on: replay CPU {off[0] / on[0]:.2f}, update CPU total {off[1] / on[1]:.2f}, "
-          f"median {off[2] / on[2]:.2f}, p99 {off[3] / on[3]:.2f} (load average {os.getloadavg()[0]:.1f})")
+    b, a = fig[False], fig[True]
+    print(f"  A/B {name} ratio before/default: replay CPU {b[0] / a[0]:.2f}, update CPU total "
+          f"{b[1] / a[1]:.2f}, median {b[2] / a[2]:.2f}, p99 {b[3] / a[3]:.2f} (load average "
+          f"{os.getloadavg()[0]:.1f})")
 
 
 def _vision_errors(res, sc):
