@@ -172,6 +172,7 @@ def collect(scenario_name: str, seed: int, every: int = 2, max_distance_m: float
     from datasets.scenario import load_scenario
     from datasets.simulator import simulate
     from vision.detector import MarkerDetector
+    from vision.evaluation import rendering_hook
 
     sc = load_scenario(scenario_name)
     camera = sc.cameras[0].camera
@@ -190,17 +191,10 @@ def collect(scenario_name: str, seed: int, every: int = 2, max_distance_m: float
     counts = [0, 0]
     t0 = time.process_time()
 
-    def hook(ctx):
-        exp = ctx.exposure
-        if exp.camera != camera.name or exp.frame_id % every:
-            return None
-        if -ctx.p_CinR_m[2] - runway.marker_setback_m > max_distance_m:
-            return None
-        frame = renderer.render(ctx.R_CtoR, ctx.p_CinR_m, ctx.omega_CinC_radps, ctx.v_CinR_mps,
-                                exposure_s=exp.exposure_s, t_ns=exp.t_ns, frame_id=exp.frame_id)
+    def on_frame(frame) -> None:
         tr = frame.truth
         if not np.all(tr.corners_visible):
-            return None
+            return
         counts[0] += 1
         image = cv2.imdecode(np.frombuffer(frame.encode(), np.uint8), cv2.IMREAD_UNCHANGED)
         det = detector.detect(image)
@@ -209,9 +203,9 @@ def collect(scenario_name: str, seed: int, every: int = 2, max_distance_m: float
             out.append(sample_from_detection(scenario_name, seed, tr.distance_to_threshold_m, K,
                                              P_all, det, R_from_quat_wxyz(tr.q_CtoR_wxyz),
                                              tr.p_CinR_m, truth_corners_px=tr.corners_px))
-        return None
 
-    simulate(sc, seed=seed, image_hook=hook)
+    simulate(sc, seed=seed,
+             image_hook=rendering_hook(renderer, camera.name, runway, every, max_distance_m, on_frame))
     log(f"  {scenario_name} seed {seed}: {counts[1]} detections of {counts[0]} frames "
         f"(every {every}th <= {max_distance_m:.0f} m), {time.process_time() - t0:.0f} s CPU")
     return out

@@ -680,7 +680,7 @@ class NavigationFilter:
             return (lambda value: model, z, cov, noise_model(cov, robust, opt.robust_threshold), None)
         # the detector's slow error as a state (FusionOptions.vision_bias): h(X) + L w, with
         # L L^T = cov; the white part is L (I - diag(rho^2)) L^T
-        _, L_fix, white = self._vision_error_split(rec, cov)
+        _, L_fix, white = self._vision_error_model(rec, cov)
         plain = model
 
         def biased(R: np.ndarray, p: np.ndarray, v: np.ndarray, w: np.ndarray | None):
@@ -695,7 +695,7 @@ class NavigationFilter:
         P_w = cov.wb.get(j) if cov is not None else None
         return P_w if P_w is not None else np.diag(self.options.vision_bias_rho ** 2)
 
-    def _vision_error_split(self, rec: VisionFix, cov: np.ndarray) -> tuple[int, np.ndarray, np.ndarray]:
+    def _vision_error_model(self, rec: VisionFix, cov: np.ndarray) -> tuple[int, np.ndarray, np.ndarray]:
         """(camera number j, ``L`` with ``L L^T = cov``, white covariance
         ``L (I - diag(rho^2)) L^T``) of the vision-error state (``FusionOptions.vision_bias``):
         the fix's total covariance stays ``cov``."""
@@ -743,7 +743,7 @@ class NavigationFilter:
                 return build_corrected
 
             if self.options.vision_bias_states:  # e(X) + L w on the fix's node (module docstring)
-                j, L_fix, white = self._vision_error_split(rec, cov)
+                j, L_fix, white = self._vision_error_model(rec, cov)
 
                 def build_w(node: Node, v: NodeValue) -> _Model:
                     e, J = vision_pose_residual(v.pose, T_CtoB, self.R_NtoR, T_meas)
@@ -766,7 +766,7 @@ class NavigationFilter:
         pts = self.key_points_inR
         with_w = self.options.vision_bias_states
         if with_w:  # h(X) + L w on the fix's node (module docstring)
-            j, L_fix, white = self._vision_error_split(rec, cov_k)
+            j, L_fix, white = self._vision_error_model(rec, cov_k)
 
         def build_key(node: Node, v: NodeValue) -> _Model:
             R, p = v.pose.rotation().matrix(), np.asarray(v.pose.translation())

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -23,7 +23,7 @@ from datasets.frames import R_FRDtoC, euler_from_R
 
 __all__ = ["BINS_M", "WRONG_READING_PX", "FrameResult", "Evaluation", "evaluate",
            "attitude_ypr_deg", "format_table", "pose_tangent_error", "pose_nees",
-           "corner_error_px"]
+           "corner_error_px", "rendering_hook"]
 
 #: distance bins of the seed's Table 1 (plus 500-600 m), m
 BINS_M: tuple[tuple[float, float], ...] = ((50.0, 100.0), (100.0, 200.0), (200.0, 300.0),
@@ -259,14 +259,7 @@ def evaluate(scenario, seed: int | None = None, max_distance_m: float = 800.0,
         det = detector.detect(image)
         return det.detected, det, (time.perf_counter() - t0) * 1e3
 
-    def hook(ctx):
-        exp = ctx.exposure
-        if exp.camera != camera.name or exp.frame_id % every:
-            return None
-        if -ctx.p_CinR_m[2] - runway.marker_setback_m > max_distance_m:
-            return None
-        frame = renderer.render(ctx.R_CtoR, ctx.p_CinR_m, ctx.omega_CinC_radps, ctx.v_CinR_mps,
-                                exposure_s=exp.exposure_s, t_ns=exp.t_ns, frame_id=exp.frame_id)
+    def on_frame(frame) -> None:
         ok, det, ms = run(frame)
         tr = frame.truth
         R_true = _R_from_truth(tr)
@@ -281,15 +274,33 @@ def evaluate(scenario, seed: int | None = None, max_distance_m: float = 800.0,
                                      else float("nan")))
         if progress is not None:
             progress(len(ev.frames))
-        return None
 
-    simulate(scenario, seed=seed, image_hook=hook)
+    simulate(scenario, seed=seed,
+             image_hook=rendering_hook(renderer, camera.name, runway, every, max_distance_m, on_frame))
     for i, (R, p) in enumerate(runway_free_poses(camera, runway, runway_free, seed=base_seed)):
         frame = renderer.render(R, p, frame_id=10_000_000 + i)
         ok, _, _ = run(frame)
         ev.runway_free_frames += 1
         ev.false_detections += int(ok)
     return ev
+
+
+def rendering_hook(renderer, camera_name: str, runway, every: int, max_distance_m: float,
+                   on_frame: Callable[[Any], None]) -> Callable[[Any], None]:
+    """A simulator ``image_hook`` that renders every ``every``-th exposure of camera
+    ``camera_name`` within ``max_distance_m`` of the threshold with ``renderer`` (the
+    exposure's pose and motion) and hands the ``RenderedFrame`` to ``on_frame``; the simulator
+    gets no frame back (nothing is stored)."""
+    def hook(ctx) -> None:
+        exp = ctx.exposure
+        if exp.camera != camera_name or exp.frame_id % every:
+            return None
+        if -ctx.p_CinR_m[2] - runway.marker_setback_m > max_distance_m:
+            return None
+        on_frame(renderer.render(ctx.R_CtoR, ctx.p_CinR_m, ctx.omega_CinC_radps, ctx.v_CinR_mps,
+                                 exposure_s=exp.exposure_s, t_ns=exp.t_ns, frame_id=exp.frame_id))
+        return None
+    return hook
 
 
 def _R_from_truth(truth) -> np.ndarray:

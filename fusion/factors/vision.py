@@ -192,25 +192,20 @@ def vision_pose_factor(
     """
     R_NR, T_meas, T_CtoB = _pose_inputs(R_BtoC, p_CinB_m, R_NtoR, R_CtoR_meas, p_CinR_meas)
     model = _robust_noise(cov_pose_6x6, "vision cov_pose", robust, threshold)
-    if error_state is not None:
-        w_key, L = error_state[0], _error_state_matrix(error_state[1])
-
-        def error_w(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
-            e, J = vision_pose_residual(values.atPose3(this.keys()[0]), T_CtoB, R_NR, T_meas)
-            if jacobians is not None:
-                jacobians[0] = J
-                jacobians[1] = L
-            return e + L @ values.atVector(this.keys()[1])
-
-        return gtsam.CustomFactor(model, [x_key, w_key], error_w)
+    L = None if error_state is None else _error_state_matrix(error_state[1])
 
     def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
         e, J = vision_pose_residual(values.atPose3(this.keys()[0]), T_CtoB, R_NR, T_meas)
         if jacobians is not None:
             jacobians[0] = J
-        return e
+        if L is None:
+            return e
+        if jacobians is not None:
+            jacobians[1] = L
+        return e + L @ values.atVector(this.keys()[1])
 
-    return gtsam.CustomFactor(model, [x_key], error)
+    keys = [x_key] if error_state is None else [x_key, error_state[0]]
+    return gtsam.CustomFactor(model, keys, error)
 
 
 def _error_state_matrix(L: ArrayLike) -> np.ndarray:
