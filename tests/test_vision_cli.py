@@ -129,3 +129,92 @@ def test_frame_error_convention():
     # altitude = -Y_R (0.2 m higher), lateral = X_R, longitudinal = Z_R (0.5 m farther: -0.5)
     assert np.allclose(e[:3], [0.2, 0.1, -0.5])
     assert np.allclose(e[3:], [0.1, 0.0, 0.2], atol=1e-9)
+
+
+def _approach(errors_by_distance, free=2, false=0):
+    from vision.evaluation import Evaluation, FrameResult
+
+    ev = Evaluation(runway_free_frames=free, false_detections=false)
+    for d, e in errors_by_distance:
+        det = e is not None
+        err = np.array([e, -e, 0.0, 0.0, 0.0, 0.0]) if det else np.full(6, np.nan)
+        ev.frames.append(FrameResult(float(d), True, True, det, err, 5.0,
+                                     "" if det else "no marker"))
+    return ev
+
+
+def test_pooled_summary_pools_the_frames_of_every_approach_per_bin():
+    from vision.evaluation import pooled_summary
+
+    # two approaches with opposite altitude biases in 50-100 m: each alone has |bias| > std,
+    # pooled the bias is their mean and the std holds the change between them
+    a = _approach([(60, 0.10), (70, 0.12), (80, 0.11), (150, 0.2), (450, None), (520, 0.3)],
+                  free=3, false=1)
+    b = _approach([(60, -0.05), (70, -0.07), (150, 0.4), (250, 0.5)])
+    s = pooled_summary([a, b], [7, 8])
+    pooled = np.array([0.10, 0.12, 0.11, -0.05, -0.07])
+    b50 = s["bins"][0]
+    assert b50["frames"] == 5 and b50["detection_rate"] == 1.0
+    assert np.isclose(b50["altitude_m"]["bias"], pooled.mean())
+    assert np.isclose(b50["altitude_m"]["std"], pooled.std(ddof=1))
+    assert np.isclose(b50["lateral_m"]["bias"], -pooled.mean())
+    assert s["bins"][4]["detection_rate"] == 0.0  # only a's miss at 450 m
+    assert s["frames"] == 10 and s["false_detections"] == 1 and s["runway_free_frames"] == 5
+    # each approach keeps its own figures; pooled continuity is the worst approach's
+    ea, eb = s["approaches"]
+    assert ea["seed"] == 7 and ea["continuous_from_m"] == 150.0 and ea["first_detection_m"] == 520.0
+    assert eb["seed"] == 8 and eb["continuous_from_m"] == 250.0
+    assert np.isclose(ea["bins"][0]["altitude_m"]["bias"], 0.11)
+    assert np.isclose(eb["bins"][0]["altitude_m"]["std"], np.std([-0.05, -0.07], ddof=1))
+    assert s["continuous_from_m"] == 150.0 and s["first_detection_m"] == 250.0
+    assert s["missed"] == [[7, 450.0, "no marker"]]
+    json.dumps(s, allow_nan=False)
+
+
+def test_pooled_summary_has_no_continuity_when_one_approach_never_detects():
+    from vision.evaluation import pooled_summary
+
+    a = _approach([(60, 0.1), (70, 0.1)])
+    b = _approach([(60, None), (70, None)])
+    s = pooled_summary([a, b], [1, 2])
+    assert s["continuous_from_m"] is None and s["first_detection_m"] is None
+    assert s["bins"][0]["detection_rate"] == 0.5
+
+
+def test_evaluate_approaches_refuses_bad_arguments():
+    import pytest
+
+    from vision.evaluation import evaluate_approaches, pooled_summary
+
+    with pytest.raises(ValueError, match="empty"):
+        evaluate_approaches(None, [])
+    with pytest.raises(ValueError, match="distinct"):
+        evaluate_approaches(None, [1, 1])
+    with pytest.raises(ValueError, match="workers"):
+        evaluate_approaches(None, [1], workers=0)
+    with pytest.raises(ValueError, match="one seed per"):
+        pooled_summary([_approach([(60, 0.1)])], [1, 2])
+
+
+def test_evaluate_vision_over_two_approaches(capsys):
+    # the last 110 m of two approaches, every 4th frame, 2 runway-free frames each
+    status = main(["evaluate-vision", "--scenario", "septfonds-narrow", "--seed", "4",
+                   "--approaches", "2", "--max-distance-m", "110", "--every", "4",
+                   "--runway-free", "2", "--json"])
+    assert status == 0
+    s = json.loads(capsys.readouterr().out)
+    assert [a["seed"] for a in s["approaches"]] == [4, 5]
+    assert s["runway_free_frames"] >= 4 and s["false_detections"] == 0
+    b50 = s["bins"][0]
+    per = [a["bins"][0] for a in s["approaches"]]
+    assert b50["frames"] == sum(p["frames"] for p in per) > 0
+    detected = sum(p["frames"] * p["detection_rate"] for p in per)
+    assert np.isclose(b50["detection_rate"] * b50["frames"], detected) and detected >= 6
+    misses = [m for a in s["approaches"] for m in a["missed"]]
+    missed_in_bins = sum(b["frames"] * (1 - b["detection_rate"]) for b in s["bins"] if b["frames"])
+    assert len(s["missed"]) == len(misses) == round(missed_in_bins)
+    assert abs(b50["altitude_m"]["bias"]) < 0.05 and b50["altitude_m"]["std"] < 0.05
+    # the two approaches differ (their own ground texture and noise)
+    assert per[0]["altitude_m"]["bias"] != per[1]["altitude_m"]["bias"]
+    assert main(["evaluate-vision", "--scenario", "septfonds-narrow", "--approaches", "0"]) == 2
+    assert main(["evaluate-vision", "--scenario", "septfonds-narrow", "--workers", "0"]) == 2

@@ -23,7 +23,7 @@ from datasets.frames import R_FRDtoC, euler_from_R
 
 __all__ = ["BINS_M", "WRONG_READING_PX", "FrameResult", "Evaluation", "evaluate",
            "attitude_ypr_deg", "format_table", "pose_tangent_error", "pose_nees",
-           "corner_error_px", "rendering_hook"]
+           "corner_error_px", "rendering_hook", "evaluate_approaches", "pooled_summary"]
 
 #: distance bins of the seed's Table 1 (plus 500-600 m), m
 BINS_M: tuple[tuple[float, float], ...] = ((50.0, 100.0), (100.0, 200.0), (200.0, 300.0),
@@ -283,6 +283,85 @@ def evaluate(scenario, seed: int | None = None, max_distance_m: float = 800.0,
         ev.runway_free_frames += 1
         ev.false_detections += int(ok)
     return ev
+
+
+def evaluate_approaches(scenario, seeds, workers: int = 1, progress=None,
+                        **options) -> list[Evaluation]:
+    """:func:`evaluate` on several approaches, one per seed of ``seeds`` (the seed sets the
+    rendered ground texture, the paint wear and every noise draw, so each is another approach
+    to the same runway), in ``workers`` processes; ``options`` are :func:`evaluate`'s keywords.
+
+    ``progress`` is called as ``progress(done, total)`` after each finished approach. The
+    results come back in the order of ``seeds``.
+    """
+    seeds = [int(s) for s in seeds]
+    if not seeds:
+        raise ValueError("seeds must not be empty")
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"seeds must be distinct, got {seeds}")
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    out: dict[int, Evaluation] = {}
+    if workers == 1 or len(seeds) == 1:
+        for s in seeds:
+            out[s] = evaluate(scenario, seed=s, **options)
+            if progress is not None:
+                progress(len(out), len(seeds))
+    else:
+        import concurrent.futures as cf
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")  # numba / OpenCV threads do not survive a fork
+        with cf.ProcessPoolExecutor(min(workers, len(seeds)), mp_context=ctx) as pool:
+            futures = {pool.submit(evaluate, scenario, s, **options): s for s in seeds}
+            for fut in cf.as_completed(futures):
+                out[futures[fut]] = fut.result()
+                if progress is not None:
+                    progress(len(out), len(seeds))
+    return [out[s] for s in seeds]
+
+
+def pooled_summary(evaluations, seeds) -> dict[str, Any]:
+    """The ``evaluate-vision`` summary over several approaches, as the seed's Table 1 gives it
+    ("average of 4 approaches"): every bin's bias and std are over the frames of all approaches
+    together, so the std holds the approach-to-approach change of the bias as well (the seed:
+    "standard deviations in the table are larger than the real disturbance (bias change
+    added)"), and the bias is the level an error model of the sensor needs.
+
+    Counts (frames, false detections, runway-free frames, wrong readings) are sums;
+    ``first_detection_m`` and ``continuous_from_m`` are the smallest over the approaches (every
+    approach was detected from there on; None if one approach never was, or was not
+    continuous). ``approaches`` lists each approach's own figures: ``seed``,
+    ``first_detection_m``, ``continuous_from_m``, ``false_detections``, ``missed`` and per bin
+    ``bin_m``, ``frames``, ``detection_rate`` and each axis's {``bias``, ``std``}.
+    """
+    evaluations = list(evaluations)
+    seeds = [int(s) for s in seeds]
+    if len(evaluations) != len(seeds) or not evaluations:
+        raise ValueError("one seed per evaluation, at least one")
+    pooled = Evaluation(frames=[f for ev in evaluations for f in ev.frames],
+                        runway_free_frames=sum(ev.runway_free_frames for ev in evaluations),
+                        false_detections=sum(ev.false_detections for ev in evaluations))
+    summary = pooled.summary()
+    per = [ev.summary() for ev in evaluations]
+    axes = ("altitude_m", "lateral_m", "longitudinal_m", "yaw_deg", "pitch_deg", "roll_deg")
+
+    def least(key: str) -> float | None:
+        vals = [s[key] for s in per]
+        return None if any(v is None for v in vals) else min(vals)
+
+    summary["first_detection_m"] = least("first_detection_m")
+    summary["continuous_from_m"] = least("continuous_from_m")
+    summary["missed"] = [[seed, *m] for seed, s in zip(seeds, per) for m in s["missed"]]
+    summary["approaches"] = [
+        {"seed": seed, "first_detection_m": s["first_detection_m"],
+         "continuous_from_m": s["continuous_from_m"], "false_detections": s["false_detections"],
+         "missed": s["missed"],
+         "bins": [{"bin_m": b["bin_m"], "frames": b["frames"],
+                   "detection_rate": b["detection_rate"], **{a: b[a] for a in axes}}
+                  for b in s["bins"]]}
+        for seed, s in zip(seeds, per)]
+    return summary
 
 
 def rendering_hook(renderer, camera_name: str, runway, every: int, max_distance_m: float,
