@@ -231,6 +231,66 @@ def test_error_is_zero_at_truth_of_noiseless_run(noiseless, kind):
                for f in _factors_for(noiseless, rec)) > 100 * ZERO_TOL[kind]
 
 
+def test_key_features_carry_the_pose_fix_information(noiseless):
+    """The simulator's ``cov_key = J_k P J_k^T`` (numerical ``J_k`` in the camera tangent) and the
+    factor's analytic Jacobian in the body tangent give, at the truth of every noiseless fix, the
+    pose fix's information moved to the body: ``J^T cov_key^-1 J = Ad^T P^-1 Ad`` with
+    ``Ad = Ad(T_CtoB^-1)``; it is full rank (no unobservable direction of the body pose)."""
+    from fusion.factors.vision import mount_pose
+
+    Ad = mount_pose(R_BtoC, p_CinB).inverse().AdjointMap()
+    fixes = noiseless.of_type(VisionFix)
+    assert len(fixes) > 100
+    for rec in fixes:
+        s = noiseless.trajectory.state_at(rec.t_ns)
+        _, J = key_features_model(K, s.R_BtoN, s.p_BinN_m, R_BtoC, p_CinB, R_NtoR, KEY_inR)
+        info_key = J.T @ np.linalg.solve(rec.cov_key, J)
+        info_pose = Ad.T @ np.linalg.solve(rec.cov_pose, Ad)
+        scale = float(np.max(np.abs(info_pose)))
+        np.testing.assert_allclose(info_key, info_pose, rtol=0, atol=1e-6 * scale)
+        assert np.linalg.eigvalsh(0.5 * (info_key + info_key.T))[0] > 1e-9 * scale
+
+
+def _gauss_newton_step(factor, pose: gtsam.Pose3) -> gtsam.Pose3:
+    """One Gauss-Newton step of a lone 6-dof factor on X from ``pose``."""
+    A, b = factor.linearize(_values(pose, np.zeros(3), 0.0)).jacobian()
+    return pose.retract(np.linalg.lstsq(A, b, rcond=None)[0])
+
+
+def test_one_gauss_newton_step_is_exact_for_the_pose_factor_not_for_key_features(noiseless):
+    """Why the key-features coupling needs relinearisation (docs/fusion.md, "Noiseless"): from
+    a linearisation point off the truth by ``delta`` (0.5 deg, 0.5 m, within ISAM2's default
+    relinearisation thresholds), one Gauss-Newton step of the pose factor lands on the truth
+    exactly (``Log(Exp(e) Exp(-e)) = 0``), that of the key-features factor (the same information)
+    leaves an error of second order in ``delta``: a quarter of it for ``delta / 2``, millimetres
+    to centimetres at these ranges; iterated, it converges to the truth in three steps."""
+    rng = np.random.default_rng(5)
+    fixes = noiseless.of_type(VisionFix)
+    for rec in (fixes[0], fixes[len(fixes) // 2], fixes[-1]):
+        s = noiseless.trajectory.state_at(rec.t_ns)
+        truth = gtsam.Pose3(gtsam.Rot3(s.R_BtoN), s.p_BinN_m)
+        pose_f, key_f = _factors_for(noiseless, rec)
+        for _ in range(3):
+            u = rng.normal(size=6)
+            delta = np.r_[u[:3] * math.radians(0.5) / np.linalg.norm(u[:3]),
+                          u[3:] * 0.5 / np.linalg.norm(u[3:])]
+            errs = []
+            for scale in (1.0, 0.5):
+                start = truth.retract(scale * delta)
+                pose_step = truth.localCoordinates(_gauss_newton_step(pose_f, start))
+                assert np.abs(pose_step).max() < 1e-9
+                errs.append(truth.localCoordinates(_gauss_newton_step(key_f, start)))
+            full, half = (np.linalg.norm(e[3:]) for e in errs)
+            assert 1e-3 < full < 0.1  # m: far above the 1 cm / 0.01 deg a noiseless run must reach
+            assert 3.6 < full / half < 4.4  # second order
+            rot_full, rot_half = (np.linalg.norm(e[:3]) for e in errs)
+            assert 3.6 < rot_full / rot_half < 4.4
+            pose = truth.retract(delta)
+            for _ in range(3):
+                pose = _gauss_newton_step(key_f, pose)
+            assert np.abs(truth.localCoordinates(pose)).max() < 1e-9
+
+
 # ------------------------------------------------------------------------------------------------
 # A small graph: nodes at a sensor's capture times, IMU preintegration between them
 # ------------------------------------------------------------------------------------------------

@@ -32,6 +32,13 @@ Residual ``h(X) - z`` with covariance ``VisionFix.cov_key`` (px^2). Jacobians::
     dq_i/dxi = R_BtoC [skew(q_i^B), -I],  q_i^B = R_BtoN^T (R_NtoR^T P_i - p_BinN)
     dq_V/dxi = R_BtoC [skew(q_V^B), 0],   q_V^B = R_BtoN^T R_NtoR^T d
 
+With ``J`` invertible and ``cov_key = J_k P J_k^T`` (the simulator's) the information about the
+pose is the pose fix's, but the model is not linear along the pose tangent: one Gauss-Newton step
+from a linearisation point off by ``delta`` leaves an error of second order in ``delta`` (0.5 deg
+and 0.5 m off at 400 m: 0.3-3 cm), where the pose factor's step is exact from any point
+(``Log(Exp(e) Exp(-e)) = 0``). In a smoother the key-features coupling is exact only once the
+factors are relinearised near the truth (docs/fusion.md, "Noiseless").
+
 **Detector-error state.** With ``error_state = (w_key, L)`` either factor becomes
 ``r(X, w) = r(X) + L w`` (``w`` a Vector6 key, ``L`` a fixed 6 x 6 matrix; ``dr/dw = L``): the
 slowly varying part of the detector's error (``FusionOptions.vision_bias``, ``fusion.graph``
