@@ -23,8 +23,13 @@ from __future__ import annotations
 
 import abc
 import csv
+import logging
 import math
+import os
 import re
+import sys
+import tempfile
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -34,6 +39,8 @@ import numpy as np
 
 from datasets.errors import DatasetError
 
+log = logging.getLogger(__name__)
+
 _IMAGE_EXT = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm")
 
 
@@ -42,16 +49,99 @@ class VideoFrame:
     """One frame from a source.
 
     Attributes:
-        index: frame number in the source (0-based, counting frames read, not skipped ones).
+        index: frame number in the source (0-based; an image of a folder that cannot be decoded
+            is skipped but keeps its number).
         t_src_ns: capture time on the source clock, integer ns.
         image: the decoded image, (H, W, 3) uint8 BGR or (H, W) uint8.
         clock: where ``t_src_ns`` came from: ``container``, ``file``, ``host``.
+        warnings: what the image codec reported while decoding the frame (a damaged JPEG
+            decodes, with part of the picture wrong: :func:`decode_image`); empty if nothing.
     """
 
     index: int
     t_src_ns: int
     image: np.ndarray
     clock: str
+    warnings: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class DecodedImage:
+    """:func:`decode_image`'s result: the image (None if it could not be decoded) and the
+    messages the codec printed while decoding it."""
+
+    image: np.ndarray | None
+    warnings: tuple[str, ...]
+
+
+#: what libjpeg, libpng and OpenCV's image codecs print to the C standard error
+_CODEC_LINE = re.compile(r"^(libpng (error|warning)|Corrupt JPEG data|Premature end of JPEG|"
+                         r"Invalid SOS|Bogus |Unsupported marker|Warning:|\[ *(WARN|ERROR))",
+                         re.IGNORECASE)
+_FD2_LOCK = threading.Lock()
+
+
+def decode_image(data: bytes | np.ndarray, flags: int | None = None) -> DecodedImage:
+    """Decode an encoded image (``cv2.imdecode``, default ``IMREAD_UNCHANGED``) and return what
+    the codec reported instead of letting it print to the process's standard error.
+
+    libjpeg and libpng write their warnings and errors straight to file descriptor 2
+    (``Corrupt JPEG data: 1518 extraneous bytes before marker 0xd9``, ``libpng error: IDAT: CRC
+    error``): a JPEG with a flipped bit still decodes, with part of the picture wrong, and the
+    only sign of it is that line. The descriptor is redirected to a temporary file for the
+    decode (one decode at a time in the process); the codec's lines become
+    :attr:`DecodedImage.warnings`, anything else written to it meanwhile (another thread's
+    log) is passed on to the real standard error.
+    """
+    import cv2
+
+    buf = np.frombuffer(data, np.uint8) if isinstance(data, (bytes, bytearray, memoryview)) \
+        else np.asarray(data, np.uint8).ravel()
+    if buf.size == 0:
+        return DecodedImage(None, ("no data",))
+    mode = cv2.IMREAD_UNCHANGED if flags is None else flags
+    with _FD2_LOCK:
+        try:
+            sys.stderr.flush()
+            saved = os.dup(2)
+        except (OSError, ValueError):  # no standard error to take over: decode as it is
+            return DecodedImage(cv2.imdecode(buf, mode), ())
+        try:
+            with tempfile.TemporaryFile() as tmp:
+                os.dup2(tmp.fileno(), 2)
+                try:
+                    image = cv2.imdecode(buf, mode)
+                finally:
+                    os.dup2(saved, 2)
+                tmp.seek(0)
+                text = tmp.read().decode("utf-8", "replace")
+        finally:
+            os.close(saved)
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+    codec = tuple(ln for ln in lines if _CODEC_LINE.match(ln))
+    other = [ln for ln in lines if not _CODEC_LINE.match(ln)]
+    if other:
+        sys.stderr.write("\n".join(other) + "\n")
+    return DecodedImage(image, codec)
+
+
+def read_image(path: str | Path, flags: int | None = None) -> DecodedImage:
+    """:func:`decode_image` of a file's bytes.
+
+    Raises:
+        DatasetError: naming the file, when it cannot be read or decoded.
+    """
+    try:
+        data = Path(path).read_bytes()
+    except OSError as exc:
+        raise DatasetError(path, f"cannot read it: {exc.strerror or exc}") from None
+    if not data:
+        raise DatasetError(path, "empty file, not an image")
+    out = decode_image(data, flags)
+    if out.image is None:
+        why = f": {'; '.join(out.warnings)}" if out.warnings else ""
+        raise DatasetError(path, f"cannot decode this image{why}")
+    return out
 
 
 class FrameSource(abc.ABC):
@@ -59,6 +149,10 @@ class FrameSource(abc.ABC):
 
     def __init__(self, name: str) -> None:
         self.name = name
+        #: frames skipped because they could not be read or decoded (image folders)
+        self.unreadable = 0
+        #: frames that decoded with codec warnings (:attr:`VideoFrame.warnings`)
+        self.decode_warnings = 0
 
     @abc.abstractmethod
     def frames(self) -> Iterator[VideoFrame]:
@@ -219,13 +313,27 @@ class ImageFolderSource(FrameSource):
         return [int(t) for t, _ in self._items]
 
     def frames(self) -> Iterator[VideoFrame]:
-        import cv2
-
-        for index, (t, path) in enumerate(self._items):
-            image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-            if image is None:
-                raise DatasetError(path, "cannot decode this image", index)
-            yield VideoFrame(index, int(t), image, self._clock)
+        """The decodable images in time order. An image that cannot be read or decoded is
+        skipped, logged and counted (:attr:`FrameSource.unreadable`), and the ones after it
+        still come; one that decodes with codec warnings (a damaged JPEG) comes with them
+        (:attr:`VideoFrame.warnings`, counted in :attr:`FrameSource.decode_warnings`). A folder
+        none of whose images can be decoded raises :class:`DatasetError`."""
+        first_problem = None
+        for index, (t, path) in enumerate(self._items):  # an unreadable image keeps its number
+            try:
+                out = read_image(path)
+            except DatasetError as exc:
+                self.unreadable += 1
+                first_problem = first_problem or exc.reason
+                log.warning("image skipped: %s", exc)
+                if self.unreadable == len(self._items):  # not one image: the folder is unusable
+                    raise DatasetError(self.folder, f"none of its {len(self._items)} images can "
+                                       f"be decoded (the first: {first_problem})") from None
+                continue
+            if out.warnings:
+                self.decode_warnings += 1
+                log.warning("%s: decoded with warnings: %s", path, "; ".join(out.warnings))
+            yield VideoFrame(index, int(t), out.image, self._clock, out.warnings)
 
 
 class LiveSource(FrameSource):

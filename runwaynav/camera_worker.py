@@ -192,6 +192,10 @@ class WorkerStats:
             NaN when none ran.
         warm_up_detected: whether the warm-up found the marker (so every stage of the detector
             ran before the first frame), None when none ran.
+        unreadable: images the source skipped because they could not be read or decoded
+            (``FrameSource.unreadable``; the frames after them still come).
+        decode_warnings: frames that decoded with codec warnings (a damaged JPEG: part of the
+            picture may be wrong; ``VideoFrame.warnings``).
     """
 
     captured: int
@@ -209,6 +213,8 @@ class WorkerStats:
     timings: tuple[FixTiming, ...] = ()
     warm_up_ms: float = float("nan")
     warm_up_detected: bool | None = None
+    unreadable: int = 0
+    decode_warnings: int = 0
 
     def stage_percentile_ms(self, stage: str, q: float) -> float:
         """Percentile ``q`` of one stage of :meth:`FixTiming.stages_ms` over the fixes; NaN
@@ -228,6 +234,7 @@ class WorkerStats:
         return {
             "captured": self.captured, "processed": self.processed, "detected": self.detected,
             "skipped": self.skipped, "dropped": self.dropped,
+            "unreadable": self.unreadable, "decode_warnings": self.decode_warnings,
             "not_detected": dict(self.not_detected),
             "latency_ms_p50": self.percentile_ms(50), "latency_ms_p99": self.percentile_ms(99),
             "latency_ms_max": max(self.latency_ms) if self.latency_ms else float("nan"),
@@ -529,7 +536,9 @@ class CameraWorker:
                                tuple(self._detect_ms), tuple(self._detect_cpu_ms),
                                self._late_ms_max, self._finished.is_set(),
                                None if self._error is None else str(self._error),
-                               tuple(self._timings), self._warm_up_ms, self._warm_up_detected)
+                               tuple(self._timings), self._warm_up_ms, self._warm_up_detected,
+                               getattr(self.source, "unreadable", 0),
+                               getattr(self.source, "decode_warnings", 0))
 
     # --- worker threads ----------------------------------------------------------------------
     def _emit(self, record: Record) -> int:

@@ -69,6 +69,8 @@ def test_bad_folders_are_refused_with_the_reason(tmp_path, case):
     with pytest.raises(DatasetError) as exc:
         list(open_video(d))
     assert str(d) in str(exc.value) or "timestamps.csv" in str(exc.value)
+    if case == "corrupt":
+        assert "none of its 1 images can be decoded" in str(exc.value)
 
 
 def test_unusable_specs(tmp_path):
@@ -287,3 +289,58 @@ def test_an_hour_of_pairs_with_drops_on_both_sides():
     # sigma ~ 2 ms / sqrt(35 400) ~ 11 us
     assert abs(p.clock.to_autopilot_ns(mid) - _true_at(truth, mid)) < 4 * p.clock.offset_sigma_ns
     assert p.clock.drift == pytest.approx(20e-6, abs=0.1e-6)
+
+
+def _noise(shape=(40, 50)):
+    return (np.random.default_rng(1).random(shape) * 255).astype(np.uint8)
+
+
+def test_decode_image_reports_what_the_codec_prints_instead_of_printing_it(capfd):
+    from datasets.video import decode_image
+
+    img = _noise()
+    png = cv2.imencode(".png", img)[1].tobytes()
+    good = decode_image(png)
+    assert good.warnings == () and np.array_equal(good.image, img)
+    jpg = bytearray(cv2.imencode(".jpg", img)[1].tobytes())
+    jpg[-2:-2] = bytes(16)  # stray bytes before the end marker (0xFFD9)
+    damaged = decode_image(bytes(jpg))
+    assert damaged.image is not None and damaged.image.shape == img.shape
+    assert any("Corrupt JPEG" in w for w in damaged.warnings)
+    flipped = bytearray(png)
+    flipped[len(flipped) // 2] ^= 0xFF
+    bad = decode_image(bytes(flipped))
+    assert bad.image is None and any(w.startswith("libpng error") for w in bad.warnings)
+    assert decode_image(b"").image is None
+    err = capfd.readouterr().err
+    assert "libpng" not in err and "Corrupt JPEG" not in err
+
+
+def test_decode_image_passes_other_output_on_to_stderr(monkeypatch, capfd):
+    import os
+
+    from datasets import video
+
+    def noisy(buf, mode):
+        os.write(2, b"libpng warning: iCCP: known incorrect sRGB profile\n")
+        os.write(2, b"another thread's log line\n")
+        return np.zeros((2, 2), np.uint8)
+
+    monkeypatch.setattr(cv2, "imdecode", noisy)
+    out = video.decode_image(b"\x89PNG")
+    assert out.warnings == ("libpng warning: iCCP: known incorrect sRGB profile",)
+    err = capfd.readouterr().err
+    assert "another thread's log line" in err and "iCCP" not in err
+
+
+def test_read_image_names_the_file(tmp_path):
+    from datasets.video import read_image
+
+    with pytest.raises(DatasetError, match="no-such.png.*cannot read"):
+        read_image(tmp_path / "no-such.png")
+    (tmp_path / "empty.png").write_bytes(b"")
+    with pytest.raises(DatasetError, match="empty.png.*empty file"):
+        read_image(tmp_path / "empty.png")
+    (tmp_path / "text.jpg").write_bytes(b"plain text")
+    with pytest.raises(DatasetError, match="text.jpg.*cannot decode"):
+        read_image(tmp_path / "text.jpg")

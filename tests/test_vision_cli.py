@@ -52,6 +52,22 @@ def test_detect_json_lines(tmp_path, capsys):
     assert (tmp_path / "ov" / "empty_overlay.png").exists()
 
 
+def test_detect_reports_a_damaged_jpeg_on_its_line(tmp_path, capfd):
+    cam_file, good, *_ = _setup(tmp_path)
+    jpg = bytearray(cv2.imencode(".jpg", cv2.imread(str(good)))[1].tobytes())
+    jpg[-2:-2] = bytes(16)  # stray bytes before the end marker: decodes, with a codec warning
+    damaged = tmp_path / "damaged.jpg"
+    damaged.write_bytes(bytes(jpg))
+    assert main(["detect", str(good), str(damaged), "--camera", str(cam_file),
+                 "--marker", "septfonds", "--json"]) == 0
+    out = capfd.readouterr()
+    a, b = (json.loads(s) for s in out.out.strip().splitlines())
+    assert a["warnings"] == [] and any("Corrupt JPEG" in w for w in b["warnings"])
+    assert "Corrupt JPEG" not in out.err  # on the image's line, not printed by libjpeg
+    assert main(["detect", str(damaged), "--camera", str(cam_file), "--marker", "septfonds"]) == 0
+    assert "decoded with warnings: Corrupt JPEG" in capfd.readouterr().out
+
+
 def test_detect_text_output(tmp_path, capsys):
     cam_file, good, none, _, _, _ = _setup(tmp_path)
     assert main(["detect", str(good), str(none), "--camera", str(cam_file),

@@ -289,16 +289,52 @@ def test_blocking_hand_off_processes_every_frame_and_the_output_is_bounded(tmp_p
     assert [r.frame_id for r in left] == list(range(107, 112))
 
 
+class _FailingSource(ImageFolderSource):
+    """An image folder whose device is lost after ``n`` frames."""
+
+    def __init__(self, folder, n):
+        super().__init__(folder)
+        self.n = n
+
+    def frames(self):
+        for k, frame in enumerate(super().frames()):
+            if k == self.n:
+                raise DatasetError(self.name, "device lost")
+            yield frame
+
+
 def test_a_source_failure_reaches_the_consumer(tmp_path):
-    folder = _folder(tmp_path / "f", 3, 100_000_000)
-    (folder / f"frame_{1_300_000_000:015d}.png").write_bytes(b"not a png")
-    with CameraWorker(ImageFolderSource(folder), _SlowDetector(0.0),
+    folder = _folder(tmp_path / "f", 5, 100_000_000)
+    with CameraWorker(_FailingSource(folder, 3), _SlowDetector(0.0),
                       WorkerOptions(realtime=False, handoff=HandOff.BLOCK)) as w:
         assert w.wait(10.0)
         assert len(w.get()) == 3
-        with pytest.raises(DatasetError, match="cannot decode"):
+        with pytest.raises(DatasetError, match="device lost"):
             w.get()
-        assert "cannot decode" in w.stats().error
+        assert "device lost" in w.stats().error
+
+
+def test_an_undecodable_image_is_skipped_counted_and_the_next_ones_still_come(tmp_path, capfd):
+    folder = _folder(tmp_path / "f", 4, 100_000_000)
+    (folder / f"frame_{1_150_000_000:015d}.png").write_bytes(b"not a png")  # between 1 and 2
+    img = (np.random.default_rng(0).random((48, 64)) * 255).astype(np.uint8)
+    jpg = bytearray(cv2.imencode(".jpg", img)[1].tobytes())
+    jpg[-2:-2] = bytes(16)  # stray bytes before the end marker: decodes, with a codec warning
+    (folder / f"frame_{1_250_000_000:015d}.jpg").write_bytes(bytes(jpg))
+    det = _SlowDetector(0.0)
+    with CameraWorker(ImageFolderSource(folder), det,
+                      WorkerOptions(realtime=False, handoff=HandOff.BLOCK)) as w:
+        assert w.wait(10.0)
+        records = w.get()
+        s = w.stats()
+    assert s.error is None and s.finished
+    assert s.captured == s.processed == det.calls == 5  # 4 PNGs and the damaged JPEG
+    assert s.unreadable == 1 and s.decode_warnings == 1
+    assert s.summary()["unreadable"] == 1 and s.summary()["decode_warnings"] == 1
+    exposures = [r for r in records if isinstance(r, CameraExposure)]
+    # frame numbers are the folder positions: the unreadable image (position 2) keeps its own
+    assert [r.frame_id for r in exposures] == [0, 1, 3, 4, 5]
+    assert "Corrupt JPEG" not in capfd.readouterr().err  # reported, not printed by libjpeg
 
 
 def test_worker_options_are_checked():

@@ -22,10 +22,11 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     import cv2
-    import numpy as np
 
     from datasets.camera import load_camera
+    from datasets.errors import DatasetError
     from datasets.runway import load_marker
+    from datasets.video import read_image
     from vision import Detection, MarkerDetector
     from vision.report import detection_json, draw_overlay
 
@@ -37,12 +38,13 @@ def run(args: argparse.Namespace) -> int:
         overlay_dir.mkdir(parents=True, exist_ok=True)
     status = 0
     for path in args.images:
-        try:  # read the bytes ourselves: cv2.imread would only warn on stderr
-            data = np.frombuffer(Path(path).read_bytes(), np.uint8)
-            image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
-            problem = "cannot decode it"
-        except OSError as exc:
-            image, problem = None, exc.strerror or str(exc)
+        # the codec's complaints (a damaged JPEG decodes with part of the picture wrong) are
+        # reported on the image's line, not printed to stderr by libjpeg / libpng
+        try:
+            decoded = read_image(path)
+            image, warnings = decoded.image, decoded.warnings
+        except DatasetError as exc:
+            image, warnings, problem = None, (), exc.reason
         t0 = time.perf_counter()
         if image is None:
             det = Detection.rejected(f"unreadable image: {path!r}: {problem}", marker.n_bars)
@@ -50,15 +52,18 @@ def run(args: argparse.Namespace) -> int:
         else:
             det = detector.detect(image)
         elapsed_ms = (time.perf_counter() - t0) * 1e3
+        note = f" [decoded with warnings: {'; '.join(warnings)}]" if warnings else ""
         if args.json:
-            print(json.dumps(detection_json(path, det, elapsed_ms), allow_nan=False), flush=True)
+            line = detection_json(path, det, elapsed_ms)
+            line["warnings"] = list(warnings)
+            print(json.dumps(line, allow_nan=False), flush=True)
         elif det.detected:
             x, y, z = det.p_CinR_m
             print(f"{path}: detected, camera at X_R {x:+.2f} m, altitude {-y:.2f} m, "
                   f"distance {-z:.2f} m; {det.n_bars}/{marker.n_bars} bars, cost {det.cost:.3f}, "
-                  f"{elapsed_ms:.1f} ms", flush=True)
+                  f"{elapsed_ms:.1f} ms{note}", flush=True)
         else:
-            print(f"{path}: not detected: {det.reason} ({elapsed_ms:.1f} ms)", flush=True)
+            print(f"{path}: not detected: {det.reason} ({elapsed_ms:.1f} ms){note}", flush=True)
         if overlay_dir is not None and image is not None:
             out = overlay_dir / f"{Path(path).stem}_overlay.png"
             if not cv2.imwrite(str(out), draw_overlay(image, camera, det)):
