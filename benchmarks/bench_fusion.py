@@ -15,8 +15,12 @@ the gates) follows it and is timed on its own. A/B in the same process (``AB_CAS
 default against the path it replaced, interleaved: ``linearize_from_gate`` off (GTSAM
 linearises the predicted measurements' Python factors, before 2026-12-15) and on, and
 ``vision_bias`` off (fixes fused as white noise, before 2026-12-15) and on (the vision-error
-state, 6 more values per node); per variant the replay's process CPU time (best of
-``AB_PAIRS``) and the updates' thread CPU (total, median, p99; medians over the pairs).
+state, 6 more values per node), and ``vision_bias_from_first_fix`` off (``W`` on every node
+from the start) and on (``W`` from a camera's first fix, the same estimate), and
+``relinearize_at_start`` off and on (the first 10 updates relinearise every variable); per variant the
+replay's process CPU time (best of ``AB_PAIRS``) and the updates' thread CPU (total, median,
+p99; medians over the pairs). The slowest 1 % of the default replay's updates are listed with
+what they contained (``SmootherGraph.update_log``), and the update CPU per kind of update.
 
 **Accuracy.** The built-in ``septfonds-gnss-loss`` (2 km to 50 m, GNSS lost 600 m before the
 threshold): per distance bin the 95th percentile of the altitude and lateral errors of the raw vision
@@ -133,6 +137,7 @@ def _speed() -> None:
               f"total {sum(f.marginalise_cpu_ms) / 1e3:.2f} s (after each update: the nodes "
               "leaving the window, once a second with their published covariances; the gates' "
               "covariance of the newest node every covariance_period_s)")
+    _slowest(f)
     for k, (mb, nodes, buf) in marks.items():
         print(f"  at record {k:>6}: resident {mb:6.1f} MB, {nodes} nodes, {buf} IMU samples buffered")
     print(f"  baseline: GTSAM preintegration of the {len(imu)} samples alone {base:.3f} s "
@@ -146,10 +151,53 @@ def _speed() -> None:
         _ab(name, before, label_b, label_a, sc, res)
 
 
+def _slowest(f: NavigationFilter) -> None:
+    """The slowest 1 % of the updates (thread CPU) with what they contained
+    (``SmootherGraph.update_log``), and the update CPU per kind of update."""
+    log = [i for i in f.graph.update_log if not i.restart]
+    cpu = list(f.update_cpu_ms)
+    if not cpu or len(log) != len(cpu):  # a restart's update is not timed: the pairs are lost
+        print(f"  slowest updates: not paired ({len(log)} logged, {len(cpu)} timed)")
+        return
+    t0 = log[0].t_ns
+    order = sorted(range(len(cpu)), key=lambda k: -cpu[k])
+    n = max(1, len(cpu) // 100)
+    print(f"  slowest 1 % of the updates ({n} of {len(cpu)}; t since the first update, s; re-elim /"
+          " relin: variables re-eliminated / relinearised; py: nonlinear Python factors):")
+    for k in order[:n + 2]:
+        i = log[k]
+        print(f"    {cpu[k]:6.2f} ms  t {(i.t_ns - t0) / 1e9:5.1f}  nodes {i.nodes:2d} keys {i.keys:3d}  "
+              f"re-elim {i.reeliminated:3d} relin {i.relinearized:3d}{' (check)' if i.relin_check else ''}"
+              f"{' whole window' if i.whole_window else ''}  new nodes {i.new_nodes} removals {i.removals} "
+              f"factors {i.factors} py {i.python}{'' if i.converged else ' (before linearize_once)'}"
+              f"{f'  new W {i.new_w}' if i.new_w else ''}"
+              f"{f'  after marginalising {i.marginalised}' if i.marginalised else ''}")
+    after = [cpu[k] for k, i in enumerate(log) if i.marginalised]
+    if after:
+        print(f"    updates right after a marginalisation: {len(after)}, median {np.median(after):.2f} ms, "
+              f"{int(np.sum(np.array(after) >= np.percentile(cpu, 99)))} at or above the p99")
+    kinds = {
+        "before linearize_once": lambda i: not i.converged,
+        "relinearisation check (after)": lambda i: i.converged and i.relin_check,
+        "window > 30 nodes (vision), other": lambda i: i.converged and not i.relin_check and i.nodes > 30,
+        "window <= 30 nodes, other": lambda i: i.converged and not i.relin_check and i.nodes <= 30,
+    }
+    for name, sel in kinds.items():
+        c = np.array([cpu[k] for k, i in enumerate(log) if sel(i)])
+        re_ = [i.reeliminated for i in log if sel(i)]
+        if len(c):
+            print(f"    {name:36s} {len(c):4d} updates: median {np.median(c):.2f} ms, max {c.max():.2f} ms, "
+                  f"{int(np.sum(c >= np.percentile(cpu, 99)))} at or above the p99; re-eliminated "
+                  f"median {np.median(re_):.0f}")
+
+
 #: (option, its value before, label before, label of the default): the A/B runs of ``_speed``
 AB_CASES = (
     ("linearize_from_gate", False, "off (GTSAM linearises)", "on (default)"),
     ("vision_bias", False, "off (fixes white)", "on (default: W(k) per node)"),
+    ("vision_bias_from_first_fix", False, "off (W on every node)", "on (default: W from a camera's first fix)"),
+    ("relinearize_at_start", False, "off (ISAM2's partial check only)",
+     "on (default: the first 10 updates relinearise every variable)"),
 )
 
 

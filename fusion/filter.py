@@ -690,10 +690,9 @@ class NavigationFilter:
 
     def _vision_error_cov(self, j: int) -> np.ndarray:
         """The gate's covariance of camera ``j``'s vision-error state: the newest node's
-        marginal, or the stationary ``diag(rho^2)`` before the first one."""
-        cov = self._graph().newest_cov
-        P_w = cov.wb.get(j) if cov is not None else None
-        return P_w if P_w is not None else np.diag(self.options.vision_bias_rho ** 2)
+        marginal, or the random walk's since the start while the camera has no state yet
+        (``SmootherGraph.vision_error_cov``)."""
+        return self._graph().vision_error_cov(j)
 
     def _vision_error_model(self, rec: VisionFix, cov: np.ndarray) -> tuple[int, np.ndarray, np.ndarray]:
         """(camera number j, ``L`` with ``L L^T = cov``, white covariance
@@ -895,7 +894,7 @@ class NavigationFilter:
         if not math.isfinite(ratio) or ratio > 1.0:
             out.append(self._status(m, Reason.GATE, nu, S, ratio, detail=f"NIS {nis:.3g}"))
             return
-        g.add_factor(model.factor, m)
+        g.add_factor(model.factor, m, self.timeline)  # the timeline: a first fix begins W's chain
         out.append(self._status(m, None, nu, S, ratio))
 
     def _anchor(self, t_ns: int) -> Node | None:

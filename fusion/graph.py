@@ -20,7 +20,10 @@ Factors between consecutive nodes a -> b (one :class:`fusion.timeline.Interval`)
   detector's slowly varying error ``W(k, j)`` (Vector6, in units of the fix's own standard
   deviations: the fix model is ``h(X) + L w``, ``L L^T`` the fix covariance), a Gauss-Markov
   process of std ``rho_k`` per component (``vision_bias_fraction``) and time constant tau as a random walk
-  ``w_b = w_a + n, n ~ N(0, 2 diag(rho^2) (t_b - t_a) / tau)``.
+  ``w_b = w_a + n, n ~ N(0, 2 diag(rho^2) (t_b - t_a) / tau)``; with
+  ``vision_bias_from_first_fix`` (default) only on the camera's first fused fix's node and the
+  newer ones, with the prior the walk reached since the start
+  (:meth:`SmootherGraph.cover_vision_error`: the same estimate).
 
 so every inserted value has a factor. Measurement factors come from ``fusion.factors``; the
 predicted scalar measurements (``fusion.predicted.PredictedTerm``) queued for one update are
@@ -77,6 +80,7 @@ import math
 import time
 from collections import deque
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import gtsam
 import numpy as np
@@ -116,6 +120,9 @@ def E(i: int) -> int:
 
 #: the index bits of a ``gtsam.Symbol`` key (the character is in the top 8 bits)
 _INDEX_MASK = (1 << 56) - 1
+
+#: the character of the vision-error keys ``W`` (top 8 bits of a ``gtsam.Symbol`` key)
+_W_CHAR = ord("w")
 
 #: most cameras with a vision-error state (``W`` keys interleave node and camera numbers)
 MAX_BIAS_CAMERAS = 16
@@ -222,10 +229,16 @@ class _Batch:
     #: stackable predicted measurements (``fusion.predicted.PredictedTerm``), one factor per
     #: anchor at commit
     predicted: list[tuple[PredictedTerm, object]] = field(default_factory=list)
+    #: vision-error states new on committed nodes, (node index, camera) -> (node, value)
+    w_values: dict[tuple[int, int], tuple[Node, np.ndarray]] = field(default_factory=dict)
+    #: committed intervals that get the W random walk of cameras, by id() -> (interval, cameras)
+    w_links: dict[int, tuple[Interval, list[int]]] = field(default_factory=dict)
+    #: the prior of a camera's W chain, camera -> (its first node, value, covariance)
+    w_priors: dict[int, tuple[Node, np.ndarray, np.ndarray]] = field(default_factory=dict)
 
     def empty(self) -> bool:
         return not (self.nodes or self.intervals or self.removals or self.factors or self.priors
-                    or self.predicted)
+                    or self.predicted or self.w_values or self.w_links or self.w_priors)
 
     def tags(self) -> list[object]:
         return [t for _, t in self.factors] + [t for _, t in self.predicted]
@@ -278,6 +291,28 @@ def relinearize_threshold_values(scale: float) -> dict[str, np.ndarray]:
             "c": scale * np.array([0.02] * 3 + [0.1] * 3), "w": np.full(6, inf)}
 
 
+class UpdateInfo(NamedTuple):
+    """What one smoother update contained (:attr:`SmootherGraph.update_log`, diagnostics: the
+    benchmark lists the slowest updates with it)."""
+
+    t_ns: int  #: the newest node's time
+    new_nodes: int
+    intervals: int  #: IMU intervals added (a split adds two)
+    removals: int  #: factor slots removed (committed intervals split, a moved W prior)
+    factors: int  #: measurement factors (a stacked predicted group counts one)
+    python: int  #: of them nonlinear Python factors (before ``linearize_once``, robust ones)
+    converged: bool  #: ``linearize_once`` applied
+    relin_check: bool  #: ISAM2 checked relinearisation in this update
+    relinearized: int  #: variables relinearised
+    reeliminated: int  #: variables re-eliminated
+    whole_window: bool  #: the suffix was the whole window (ISAM2's batch step possible)
+    keys: int  #: variables in the window after the update
+    nodes: int  #: node times in the window after the update
+    new_w: int  #: vision-error values new on committed nodes (a chain begun or extended)
+    restart: bool  #: the first update after a restart (not in the filter's update timings)
+    marginalised: int  #: variables marginalised since the previous update (its own step)
+
+
 class OrderingError(RuntimeError):
     """:class:`FixedLagIsam2` found a key re-eliminated outside its time-ordered suffix."""
 
@@ -318,10 +353,12 @@ class FixedLagIsam2:
     #: the key-time of the camera-mount keys (never marginalised: the root of the tree)
     LAST = 1 << 62
 
-    def __init__(self, lag_s: float, params: gtsam.ISAM2Params, thresholds: dict[str, np.ndarray]) -> None:
+    def __init__(self, lag_s: float, params: gtsam.ISAM2Params, thresholds: dict[str, np.ndarray],
+                 relinearize_at_start: bool = True) -> None:
         self.lag_s = float(lag_s)
         self.isam = gtsam.ISAM2(params)
         self._skip = max(int(params.relinearizeSkip), 1)
+        self._relin_at_start = bool(relinearize_at_start)
         #: the finite relinearisation thresholds, by key character code (the others: never)
         self._finite = {ord(c): np.asarray(v, float) for c, v in thresholds.items()
                         if np.all(np.isfinite(v))}
@@ -334,6 +371,8 @@ class FixedLagIsam2:
         self._count = 0
         self._result: gtsam.ISAM2Result | None = None
         self.marginalised = 0  # keys marginalised so far (diagnostics)
+        #: the last update's (relinearisation checked, suffix was the whole window)
+        self.last_update: tuple[bool, bool] = (False, False)
 
     # -- the IncrementalFixedLagSmoother API used by SmootherGraph ---------------------------
     def timestamps(self) -> dict[int, float]:
@@ -417,6 +456,14 @@ class FixedLagIsam2:
                     touched.add(time_of[k])
         self._count += 1
         relin_check = self._count % self._skip == 0 and bool(self._order)
+        # the first updates after a (re)start relinearise every variable: the first estimate
+        # (from GNSS or one fix, the yaw from the ground track) can be degrees off, and ISAM2's
+        # partial check, every ``relinearizeSkip``-th update and walking from the newest node,
+        # would leave the oldest nodes linearised there until they leave the window (the
+        # key-features factor's Gauss-Newton step is exact only near the truth:
+        # docs/fusion.md, "Noiseless")
+        early = self._relin_at_start and self._count < self._skip and bool(self._order)
+        relin_check = relin_check or early
         start = min(touched) if touched else self.LAST
         if relin_check:  # ISAM2 checks relinearisation in this update
             start = min(start, self._relinearisation_start(isam))
@@ -432,7 +479,8 @@ class FixedLagIsam2:
         first = max(bisect.bisect_left(order, start) - 1, 0)
         keys_at = self._keys_at
         n_old = sum(len(keys_at.get(t, ())) for t in order[first:])
-        if 2 * n_old >= len(time_of):
+        if early or 2 * n_old >= len(time_of):
+            # (early: every variable is relinearised, so every clique re-eliminated) or
             # ISAM2 may take its batch step (65 % of the variables affected), which orders
             # every variable: all of them get a group, and all are re-eliminated so that the
             # groups stay below the count of re-eliminated variables
@@ -454,7 +502,9 @@ class FixedLagIsam2:
             for t in order[:first + 1]:
                 for k in keys_at.get(t, ()):
                     no_relin.push_back(k)
-        self._result = isam.update(graph, values, list(removals), constrained, no_relin, reelim)
+        self._result = isam.update(graph, values, list(removals), constrained, no_relin, reelim,
+                                   early)
+        self.last_update = (relin_check, first == 0)
         # the invariant, checked (two integers): ISAM2 re-eliminated no key outside the
         # suffix (it counts the affected keys plus the new factors' keys, a list, not a set).
         # A key outside has no group and may be ordered above a newer one; marginalising it
@@ -541,11 +591,25 @@ class SmootherGraph:
         self._converged: tuple[NodeCovariance, bool] | None = None  # :attr:`converged` of a marginal
         self._cov_t_ns: int | None = None
         self.update_times_s: deque[float] = deque(maxlen=10_000)  # the latest updates' wall time
+        #: what the latest updates contained (:class:`UpdateInfo`), one per successful commit
+        self.update_log: deque[UpdateInfo] = deque(maxlen=10_000)
+        self._restarted = False
+        self._marginalised_since = 0  # keys marginalised since the last update (update_log)
         self.removed_factors = 0  # factor slots removed by interval splits (diagnostics)
         #: camera mount corrections: camera number -> (value, prior covariance); always stamped
         #: with the newest time so GTSAM never marginalises them
         self.corrections: dict[int, tuple[gtsam.Pose3, np.ndarray]] = {}
         self._new_corrections: set[int] = set()
+        #: the vision-error chains (``FusionOptions.vision_bias``): camera -> time of its oldest
+        #: node with a ``W`` (every newer node has one: :meth:`cover_vision_error`); the cameras
+        #: with a ``W`` at each node index (committed or in the batch); camera -> the random
+        #: walk's reference ``(t_ns, value, covariance)`` (its prior at the initialisation or
+        #: restart node), from which a chain's first prior is propagated; camera -> (first node,
+        #: factor slot or None while in the batch) of the chain's prior
+        self._w_start: dict[int, int] = {}
+        self._w_at: dict[int, set[int]] = {}
+        self._w_ref: dict[int, tuple[int, np.ndarray, np.ndarray]] = {}
+        self._w_prior: dict[int, tuple[Node, int | None]] = {}
         self._new_smoother()
 
     def _new_smoother(self) -> None:
@@ -563,7 +627,8 @@ class SmootherGraph:
         # (measured over 3 min: 166 slots instead of 9 160, no update-time difference)
         p.findUnusedFactorSlots = True
         self.smoother = FixedLagIsam2(self.options.smoother_lag_s, p,
-                                      relinearize_threshold_values(self.options.relinearize_threshold))
+                                      relinearize_threshold_values(self.options.relinearize_threshold),
+                                      self.options.relinearize_at_start)
 
     # -- time ------------------------------------------------------------------------------
     def stamp(self, t_ns: int) -> float:
@@ -602,9 +667,16 @@ class SmootherGraph:
                       np.asarray(s.calculateEstimateVector(V(i)), float),
                       s.calculateEstimateConstantBias(B(i)),
                       float(s.calculateEstimateVector(Z(i))[0]), gb, ilsb,
-                      {j: np.asarray(s.calculateEstimateVector(W(i, j)), float) for j in self.bias_cameras})
+                      {j: self._w_estimate(i, j) for j in sorted(self._w_at.get(i, ()))})
         self._est[i] = v
         return v
+
+    def _w_estimate(self, i: int, j: int) -> np.ndarray:
+        """``W(i, j)`` from the smoother, or its initial value while it waits in the batch."""
+        pending = self.batch.w_values.get((i, j))
+        if pending is not None:
+            return pending[1]
+        return np.asarray(self.smoother.calculateEstimateVector(W(i, j)), float)
 
     def preintegrate(self, timeline: Timeline, t0_ns: int, t1_ns: int,
                      bias: gtsam.imuBias.ConstantBias) -> gtsam.PreintegratedCombinedMeasurements:
@@ -649,9 +721,17 @@ class SmootherGraph:
 
     # -- batch -----------------------------------------------------------------------------
     def add_node(self, node: Node, value: NodeValue) -> None:
-        for j in self.bias_cameras:
-            if j not in value.wb:
-                value.wb[j] = np.zeros(6)
+        if self.bias_cameras:  # a W of every camera whose chain has begun by the node's time
+            cams = {j for j, t in self._w_start.items() if t <= node.t_ns}
+            for j in [j for j in value.wb if j not in cams]:
+                del value.wb[j]
+            for j in cams:
+                if j not in value.wb:
+                    value.wb[j] = np.zeros(6)
+            if cams:
+                self._w_at[node.index] = cams
+            else:
+                self._w_at.pop(node.index, None)
         self.batch.nodes[node.index] = node
         self.batch.values[node.index] = value
 
@@ -660,6 +740,7 @@ class SmootherGraph:
             if removed.committed:
                 self.batch.removals.extend(removed.slots)
             self.batch.intervals.pop(id(removed), None)
+            self.batch.w_links.pop(id(removed), None)  # the halves get theirs at the commit
         for iv in added:
             self.batch.intervals[id(iv)] = iv
 
@@ -680,9 +761,77 @@ class SmootherGraph:
                 gtsam.PriorFactorVector(E(i), value.ilsb[1:], N(cov.ilsb[1:, 1:]))]
         stationary = np.diag(self.options.vision_bias_rho ** 2)
         for j in self.bias_cameras:
-            self.batch.priors.append(gtsam.PriorFactorVector(
-                W(i, j), np.asarray(value.wb.get(j, np.zeros(6)), float),
-                N(cov.wb.get(j, stationary))))
+            if j in self._w_start:  # a restart inside the chain: its prior moves to this node
+                P = cov.wb.get(j)
+                w = np.asarray(value.wb.get(j, np.zeros(6)), float)
+                self._w_ref[j] = (node.t_ns, w, self.vision_error_prior(j, node.t_ns) if P is None else P)
+                self._w_start[j] = node.t_ns
+                self.batch.w_priors[j] = (node, w, self._w_ref[j][2])
+                self._w_prior[j] = (node, None)
+            elif j not in self._w_ref:  # the initialisation: where the random walk starts
+                self._w_ref[j] = (node.t_ns, np.asarray(value.wb.get(j, np.zeros(6)), float),
+                                  np.asarray(cov.wb.get(j, stationary), float))
+                if not self.options.vision_bias_from_first_fix:  # W on every node from here
+                    self._w_start[j] = node.t_ns
+                    self._w_at.setdefault(i, set()).add(j)
+                    self.batch.values[i].wb[j] = self._w_ref[j][1].copy()
+                    self.batch.w_priors[j] = (node, self._w_ref[j][1], self._w_ref[j][2])
+                    self._w_prior[j] = (node, None)
+
+    def vision_error_prior(self, j: int, t_ns: int | None) -> np.ndarray:
+        """Covariance of camera ``j``'s vision-error state at ``t_ns`` before any fix of the
+        camera: the random walk from its reference, ``P_ref + 2 diag(rho^2) (t - t_ref) / tau``
+        (what the chain of ``W`` from the reference node would give: nothing else acts on it)."""
+        rho2 = self.options.vision_bias_rho ** 2
+        ref = self._w_ref.get(j)
+        if ref is None:
+            return np.diag(rho2)
+        t_ref, _, P = ref
+        dt = 0.0 if t_ns is None else max(int(t_ns) - t_ref, 0) / NS
+        return P + np.diag(2.0 * rho2 * dt / self.options.vision_bias_tau_s)
+
+    def vision_error_cov(self, j: int) -> np.ndarray:
+        """The gates' covariance of camera ``j``'s vision-error state: the newest marginal's,
+        or, while that has no ``W`` of the camera, :meth:`vision_error_prior` at its time."""
+        cov = self.newest_cov
+        P = cov.wb.get(j) if cov is not None else None
+        return P if P is not None else self.vision_error_prior(j, self._cov_t_ns)
+
+    def cover_vision_error(self, timeline: Timeline, node: Node, j: int) -> None:
+        """Give camera ``j``'s vision-error state to ``node`` and every newer node (the chain
+        begins at a camera's first fused fix; a later-arriving older fix extends it back to its
+        own node): ``W`` values (on committed nodes too), the random-walk factors of the
+        intervals between them (committed intervals get them added, the batch's at the commit),
+        and the chain's prior moved to ``node`` (the committed one removed), propagated from the
+        camera's reference (:meth:`vision_error_prior`). A no-op when the chain covers ``node``."""
+        start = self._w_start.get(j)
+        if start is not None and start <= node.t_ns:
+            return
+        _, w_ref, _ = self._w_ref.get(j, (node.t_ns, np.zeros(6), None))
+        b = self.batch
+        for n in timeline.nodes:
+            if n.t_ns < node.t_ns:
+                continue
+            if start is not None and n.t_ns >= start:
+                break
+            self._w_at.setdefault(n.index, set()).add(j)
+            pending = b.values.get(n.index)
+            if pending is not None:
+                pending.wb[j] = np.array(w_ref, float)
+            else:
+                b.w_values[(n.index, j)] = (n, np.array(w_ref, float))
+                cached = self._est.get(n.index)
+                if cached is not None:  # read before: the new state's value until the update
+                    cached.wb[j] = np.array(w_ref, float)
+            iv = timeline.interval_after(n)
+            if iv is not None and iv.committed:
+                b.w_links.setdefault(id(iv), (iv, []))[1].append(j)
+        old = self._w_prior.get(j)
+        if old is not None and old[1] is not None:
+            b.removals.append(old[1])
+        b.w_priors[j] = (node, np.array(w_ref, float), self.vision_error_prior(j, node.t_ns))
+        self._w_prior[j] = (node, None)
+        self._w_start[j] = node.t_ns
 
     def ensure_correction(self, j: int, prior_cov: np.ndarray) -> None:
         """Add the mount-correction state of camera ``j`` (identity, prior ``prior_cov``)."""
@@ -701,9 +850,23 @@ class SmootherGraph:
             c = self._est_corr[j] = self.smoother.calculateEstimatePose3(C(j))
         return c
 
-    def add_factor(self, factor: gtsam.NonlinearFactor | PredictedTerm, tag: object) -> None:
+    def add_factor(self, factor: gtsam.NonlinearFactor | PredictedTerm, tag: object,
+                   timeline: Timeline | None = None) -> None:
         """Queue a measurement factor; a :class:`~fusion.predicted.PredictedTerm` is stacked at
-        commit with the other terms of its anchor (one Python factor per anchor and update)."""
+        commit with the other terms of its anchor (one Python factor per anchor and update).
+        With ``timeline``, a factor on a vision-error state ``W(i, j)`` its chain does not
+        cover yet (the camera's first fix, or a late one before it) extends the chain
+        (:meth:`cover_vision_error`)."""
+        if timeline is not None and self.bias_cameras:
+            keys = factor.keys if isinstance(factor, PredictedTerm) else factor.keys()
+            for key in keys:
+                if key >> 56 == _W_CHAR:
+                    i, j = divmod(key & _INDEX_MASK, MAX_BIAS_CAMERAS)
+                    if j not in self._w_at.get(i, ()):
+                        node = next((n for n in timeline.nodes if n.index == i), None)
+                        if node is None:
+                            raise ValueError(f"vision-error state of node {i}: no such node in the window")
+                        self.cover_vision_error(timeline, node, j)
         if isinstance(factor, PredictedTerm) and factor.stackable:
             self.batch.predicted.append((factor, tag))
             return
@@ -740,7 +903,10 @@ class SmootherGraph:
             values.insert(j=key, pose3=self.correction(n))
             return
         if c == "w":
-            values.insert(j=key, vector=np.asarray(self.value_at(n // MAX_BIAS_CAMERAS).wb[n % MAX_BIAS_CAMERAS], float))
+            i, j = divmod(n, MAX_BIAS_CAMERAS)
+            pending = self.batch.w_values.get((i, j))
+            w = pending[1] if pending is not None else self.value_at(i).wb[j]
+            values.insert(j=key, vector=np.asarray(w, float))
             return
         v = self.value_at(n)
         if c == "x":
@@ -821,8 +987,8 @@ class SmootherGraph:
         stamps: dict[int, float] = {}
         with_g = self.options.gnss_bias
         with_ils = self.options.ils_bias_states
-        cams = self.bias_cameras
-        per_iv = 2 + int(with_g) + 2 * int(with_ils) + len(cams)
+        w_at = self._w_at
+        per_iv = 2 + int(with_g) + 2 * int(with_ils)  # interval factors besides the W walks
         w_rate = self.options.vision_bias_rho * np.sqrt(2.0 / self.options.vision_bias_tau_s)
         g_rate = self.options.gnss_bias_sigma_m * np.sqrt(2.0 / self.options.gnss_bias_tau_s)
         o = self.options
@@ -844,24 +1010,37 @@ class SmootherGraph:
                 values.insert(j=E(i), vector=np.asarray(v.ilsb[1:], float))
                 stamps[L(i)] = s
                 stamps[E(i)] = s
-            for j in cams:
+            for j in sorted(w_at.get(i, ())):
                 values.insert(j=W(i, j), vector=np.asarray(v.wb[j], float))
                 stamps[W(i, j)] = s
             if len(stamps) > n_stamps:
                 times.update(dict.fromkeys(list(stamps)[n_stamps:], b.nodes[i].t_ns))
+        for (i, j), (node, w) in b.w_values.items():  # W new on committed nodes
+            values.insert(j=W(i, j), vector=np.asarray(w, float))
+            stamps[W(i, j)] = self.stamp(node.t_ns)
+            times[W(i, j)] = node.t_ns
         for f in b.priors:
             graph.add(f)
+        n_slot = len(b.priors)  # position of the next factor in the update's new factors
+        w_prior_at: list[tuple[int, Node, int]] = []
+        for j, (node, w, P) in sorted(b.w_priors.items()):
+            graph.add(gtsam.PriorFactorVector(W(node.index, j), np.asarray(w, float),
+                                              gtsam.noiseModel.Gaussian.Covariance(np.asarray(P, float))))
+            w_prior_at.append((j, node, n_slot))
+            n_slot += 1
         for j in sorted(self._new_corrections):
             value, cov = self.corrections[j]
             values.insert(j=C(j), pose3=value)
             graph.add(gtsam.PriorFactorPose3(C(j), value, gtsam.noiseModel.Gaussian.Covariance(cov)))
         n_corr = len(self._new_corrections)
+        n_slot += n_corr
         newest_stamp = self.stamp(timeline.newest.t_ns)
         for j in self.corrections:
             stamps[C(j)] = newest_stamp
             times[C(j)] = FixedLagIsam2.LAST
         ivs = sorted(b.intervals.values(), key=lambda iv: iv.left.t_ns)
         q2 = self.options.baro_bias_rw_m ** 2
+        iv_at: list[tuple[Interval, int, int, bool]] = []  # (interval, first slot, count, added)
         for iv in ivs:
             a, c = iv.left, iv.right
             pim = self.preintegrate(timeline, a.t_ns, c.t_ns, self.value(a).bias)
@@ -880,28 +1059,46 @@ class SmootherGraph:
                     graph.add(gtsam.BetweenFactorVector(
                         key(a.index), key(c.index), np.zeros(1),
                         gtsam.noiseModel.Isotropic.Sigma(1, max(rate * np.sqrt(dt), 1e-12))))
+            cams = sorted(w_at.get(a.index, ()))  # the chain goes on to the newest node
             for j in cams:
                 graph.add(gtsam.BetweenFactorVector(
                     W(a.index, j), W(c.index, j), np.zeros(6),
                     gtsam.noiseModel.Diagonal.Sigmas(np.maximum(w_rate * np.sqrt(dt), 1e-9))))
+            iv_at.append((iv, n_slot, per_iv + len(cams), False))
+            n_slot += per_iv + len(cams)
+        for iv, cams in b.w_links.values():  # committed intervals inside a new part of a chain
+            dt = (iv.right.t_ns - iv.left.t_ns) / NS
+            for j in sorted(cams):
+                graph.add(gtsam.BetweenFactorVector(
+                    W(iv.left.index, j), W(iv.right.index, j), np.zeros(6),
+                    gtsam.noiseModel.Diagonal.Sigmas(np.maximum(w_rate * np.sqrt(dt), 1e-9))))
+            iv_at.append((iv, n_slot, len(cams), True))
+            n_slot += len(cams)
         freeze = self.converged
         from_gate = freeze and self.options.linearize_from_gate
         lin_values = gtsam.Values()  # the linearisation point of the frozen factors
+        n_meas = n_python = 0  # measurement factors, of them nonlinear Python ones (update_log)
         for f, _ in b.factors:
+            n_meas += 1
             if isinstance(f, PredictedTerm):
                 if from_gate and f.lin is not None and not isinstance(f.noise, gtsam.noiseModel.Robust):
                     graph.add(self.frozen([f], lin_values))
                     continue
                 f = f.factor()
-            graph.add(self._measurement_factor(f, freeze))
+            f = self._measurement_factor(f, freeze)
+            n_python += isinstance(f, gtsam.CustomFactor)
+            graph.add(f)
         groups: dict[int, list[PredictedTerm]] = {}
         for term, _ in b.predicted:
             groups.setdefault(term.x_key, []).append(term)
         for terms in groups.values():
+            n_meas += 1
             if from_gate and all(t.lin is not None for t in terms):
                 graph.add(self.frozen(terms, lin_values))
             else:
-                graph.add(self._measurement_factor(predicted_group_factor(terms), freeze))
+                f = self._measurement_factor(predicted_group_factor(terms), freeze)
+                n_python += isinstance(f, gtsam.CustomFactor)
+                graph.add(f)
         newest = timeline.newest
         try:
             self.smoother.update(graph, values, stamps, list(b.removals), times, False)
@@ -918,15 +1115,26 @@ class SmootherGraph:
                               f"{len(b.removals)} removals, newest node t={newest.t_ns} ns): "
                               f"{str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__}",
                               tags) from exc
-        n_pri = len(b.priors) + n_corr
         self._new_corrections.clear()
-        for k, iv in enumerate(ivs):
-            iv.slots = tuple(slots[n_pri + per_iv * k: n_pri + per_iv * (k + 1)])
+        for iv, k, n, added in iv_at:
+            iv.slots = (iv.slots if added else ()) + tuple(slots[k:k + n])
+        for j, node, k in w_prior_at:
+            if self._w_prior.get(j, (None,))[0] is node:
+                self._w_prior[j] = (node, slots[k])
         for node in b.nodes.values():
             node.committed = True
         self.batch = _Batch()
         self.newest_committed = newest
         self.update_times_s.append(time.perf_counter() - t_start)
+        relin_check, whole = self.smoother.last_update
+        res = self.smoother.getISAM2Result()
+        self.update_log.append(UpdateInfo(
+            newest.t_ns, len(b.values), len(ivs), len(b.removals), n_meas, n_python, freeze, relin_check,
+            res.getVariablesRelinearized(), res.getVariablesReeliminated(), whole,
+            len(self.smoother._time_of), len(self.smoother._order), len(b.w_values), self._restarted,
+            self._marginalised_since))
+        self._restarted = False
+        self._marginalised_since = 0
         if defer_marginalisation:
             return []
         return self.marginalise(timeline)
@@ -965,14 +1173,18 @@ class SmootherGraph:
                     cov = self.pose_vel_covariance(node) if self.wants_covariance(node) else None
                     leaving.append((node, self.value(node), cov))
             if leaving:
-                self.smoother.marginalise()
+                self._marginalised_since += self.smoother.marginalise()
         except (RuntimeError, ValueError, IndexError) as exc:
             self._est_ok = False
             raise CommitError(f"GTSAM marginalisation failed ({len(leaving)} nodes leaving): "
                               f"{str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__}",
                               []) from exc
         if leaving:
-            timeline.drop_before(lambda t: self.stamp(t) < cutoff)
+            for node in timeline.drop_before(lambda t: self.stamp(t) < cutoff):
+                self._w_at.pop(node.index, None)
+                for j, (first, _) in list(self._w_prior.items()):
+                    if first is node:  # marginalised with its node: never removed now
+                        del self._w_prior[j]
         return leaving
 
     def covariance(self, node: Node) -> NodeCovariance:
@@ -983,7 +1195,8 @@ class SmootherGraph:
                 if self.options.ils_bias_states else np.eye(2))
         return NodeCovariance(s.marginalCovariance(X(i)), s.marginalCovariance(V(i)),
                               s.marginalCovariance(B(i)), s.marginalCovariance(Z(i)), gb, ilsb,
-                              {j: s.marginalCovariance(W(i, j)) for j in self.bias_cameras})
+                              {j: s.marginalCovariance(W(i, j)) for j in sorted(self._w_at.get(i, ()))
+                               if (i, j) not in self.batch.w_values})
 
     def wants_covariance(self, node: Node) -> bool:
         """Whether a leaving node's marginals are published (see ``smoothed_covariance_period_s``)."""
@@ -1030,6 +1243,15 @@ class SmootherGraph:
             except RuntimeError:  # not read before the failed update: predicted below
                 newer_values[n.index] = None
         gone = timeline.reset_to(node)
+        # the vision-error chains: one begun before ``node`` goes on from it (its prior there,
+        # add_prior); one begun after it was begun by the failed batch's fixes, dropped
+        for j, t in list(self._w_start.items()):
+            if t > node.t_ns:
+                del self._w_start[j]
+            else:
+                self._w_start[j] = node.t_ns
+        self._w_at.clear()
+        self._w_prior.clear()
         self._new_smoother()
         self._pim_cache.clear()
         self._est.clear()
@@ -1053,4 +1275,6 @@ class SmootherGraph:
             self.batch.intervals[id(iv)] = iv
         self.newest_cov = cov
         self._cov_t_ns = node.t_ns
+        self._restarted = True
+        self._marginalised_since = 0
         return gone

@@ -299,6 +299,11 @@ class FusionOptions:
             ``L (I - diag(rho^2)) L^T``. None (default): the coupling's measured
             :data:`VISION_BIAS_FRACTION`.
         vision_bias_tau_s: its correlation time, s.
+        vision_bias_from_first_fix: create camera ``j``'s ``W(k, j)`` only from its first fused
+            fix on (the fix's node and every newer one; a late fix before it extends the chain
+            back), with the prior the random walk would have reached since the start,
+            ``P_0 + 2 diag(rho^2) (t - t_0) / tau``: the same estimate as the state on every
+            node from the initialisation (False), with no values before the camera's first fix.
         camera_extrinsic_correction: estimate a correction ``dT`` of each camera's mount as a
             state (``C(j)``, Pose3, right perturbation: ``T_CtoB' = T_CtoB dT``, prior identity),
             kept in the window for the whole run; pose coupling only.
@@ -313,6 +318,12 @@ class FusionOptions:
         init_velocity_sigma_mps: velocity prior when it comes from two position fixes, m/s.
         relinearize_threshold: scale of the per-variable ISAM2 relinearisation thresholds
             (``fusion.graph.relinearize_thresholds``: 1 = pose 0.02 rad / 1 m, ...).
+        relinearize_at_start: the first ``relinearizeSkip`` (10) smoother updates after a
+            (re)start relinearise every variable (default True). The first estimate can be
+            degrees off (the GNSS ground track's yaw: 4.5 deg in the noiseless test), and
+            ISAM2's partial check would leave the oldest nodes linearised there until they leave
+            the window; with the key-features coupling the noiseless run then stays 3-7 cm off
+            for 10 s (docs/fusion.md, "Noiseless"). False: ISAM2's check only.
         marginalise_every_s: the smoother's key timestamps are rounded down to multiples of
             this, so GTSAM marginalises old nodes in blocks once per period instead of at every
             update. 0.5 s: the GTSAM window is then 2.5-3.5 s of nodes instead of 3-4 s with
@@ -384,6 +395,7 @@ class FusionOptions:
     vision_bias: bool = True
     vision_bias_fraction: float | tuple[float, ...] | None = None
     vision_bias_tau_s: float = 10.0
+    vision_bias_from_first_fix: bool = True
     camera_extrinsic_correction: bool = False
     extrinsic_rotation_sigma_deg: float = 1.0
     extrinsic_translation_sigma_m: float = 0.05
@@ -397,6 +409,7 @@ class FusionOptions:
     init_yaw_sigma_deg: float = 30.0
     init_velocity_sigma_mps: float = 2.0
     relinearize_threshold: float = 0.5
+    relinearize_at_start: bool = True
     marginalise_every_s: float = 0.5
     covariance_period_s: float = 2.0
     smoothed_covariance_period_s: float = 1.0
@@ -591,6 +604,7 @@ class _Fusion(config.Schema):
                            | Annotated[list[Annotated[float, pydantic.Field(gt=0, lt=1, allow_inf_nan=False)]],
                                        pydantic.Field(min_length=6, max_length=6)] | None) = None
     vision_bias_tau_s: float = pydantic.Field(10.0, gt=0, le=1e6, allow_inf_nan=False)
+    vision_bias_from_first_fix: bool = True
     camera_extrinsic_correction: bool = False
     extrinsic_rotation_sigma_deg: float = pydantic.Field(1.0, gt=0, le=90, allow_inf_nan=False)
     extrinsic_translation_sigma_m: float = pydantic.Field(0.05, gt=0, le=10, allow_inf_nan=False)
@@ -604,6 +618,7 @@ class _Fusion(config.Schema):
     init_yaw_sigma_deg: float = pydantic.Field(30.0, gt=0, le=180, allow_inf_nan=False)
     init_velocity_sigma_mps: float = pydantic.Field(2.0, gt=0, le=100, allow_inf_nan=False)
     relinearize_threshold: float = pydantic.Field(0.5, gt=0, le=100, allow_inf_nan=False)
+    relinearize_at_start: bool = True
     marginalise_every_s: float = pydantic.Field(0.5, gt=0, le=60, allow_inf_nan=False)
     covariance_period_s: float = pydantic.Field(2.0, gt=0, le=3600, allow_inf_nan=False)
     smoothed_covariance_period_s: float = pydantic.Field(1.0, ge=0, le=3600, allow_inf_nan=False)
@@ -646,7 +661,7 @@ def load_fusion_options(path: str | Path) -> FusionOptions:
             ils_bias=s.ils_bias, ils_bias_sigma_loc_ddm=s.ils_bias_sigma_loc_ddm,
             ils_bias_sigma_gs_ddm=s.ils_bias_sigma_gs_ddm, ils_bias_tau_s=s.ils_bias_tau_s,
             vision_bias=s.vision_bias, vision_bias_fraction=s.vision_bias_fraction,
-            vision_bias_tau_s=s.vision_bias_tau_s,
+            vision_bias_tau_s=s.vision_bias_tau_s, vision_bias_from_first_fix=s.vision_bias_from_first_fix,
             camera_extrinsic_correction=s.camera_extrinsic_correction,
             extrinsic_rotation_sigma_deg=s.extrinsic_rotation_sigma_deg,
             extrinsic_translation_sigma_m=s.extrinsic_translation_sigma_m,
@@ -655,7 +670,8 @@ def load_fusion_options(path: str | Path) -> FusionOptions:
             gs_sigma_ddm=s.gs_sigma_ddm, imu=ImuNoise(**s.imu.model_dump()),
             init_tilt_sigma_deg=s.init_tilt_sigma_deg, init_yaw_sigma_deg=s.init_yaw_sigma_deg,
             init_velocity_sigma_mps=s.init_velocity_sigma_mps,
-            relinearize_threshold=s.relinearize_threshold, marginalise_every_s=s.marginalise_every_s,
+            relinearize_threshold=s.relinearize_threshold,
+            relinearize_at_start=s.relinearize_at_start, marginalise_every_s=s.marginalise_every_s,
             covariance_period_s=s.covariance_period_s,
             smoothed_covariance_period_s=s.smoothed_covariance_period_s,
             linearize_once=s.linearize_once,

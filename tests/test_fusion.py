@@ -236,6 +236,157 @@ def test_shuffled_arrival_with_the_vision_error_state_on_split_nodes():
     assert dw < 0.01, dw
 
 
+@functools.lru_cache(maxsize=1)
+def _late_vision():
+    """A noisy run whose vision fixes begin ~3.5 s after the initialisation (from GNSS)."""
+    return simulate(_scenario(520.0), seed=3)
+
+
+def _w_keys(f):
+    return {k for k in f.graph.smoother.timestamps() if chr(k >> 56) == "w"}
+
+
+def test_vision_error_state_from_the_first_fix_gives_the_estimate_of_the_state_on_every_node():
+    """``vision_bias_from_first_fix`` (default): no ``W`` before the camera's first fused fix,
+    then the chain with the prior the random walk reached since the initialisation; the
+    smoothed and current states, and every vision fix's gate, equal those with ``W`` on every
+    node from the start (nothing else acts on ``W`` before a fix, so the marginal is exact)."""
+    from fusion.graph import W
+
+    res = _late_vision()
+    sc = res.scenario
+    runs = {}
+    for lazy in (False, True):
+        # the same linearisation path for both (relinearize_at_start off): the two models are
+        # equal, a forced relinearisation of slightly different iterates would differ by ~1 mm
+        f = NavigationFilter(FusionOptions(vision_bias_from_first_fix=lazy, relinearize_at_start=False),
+                             sc.runway, res.metadata,
+                             {c.camera.name: c.camera for c in sc.cameras})
+        outs, empty_checks = [], 0
+        for k, r in enumerate(res.records):
+            outs += f.push(r)
+            if lazy and f.initialised and k % 100 == 0 and not any(
+                    isinstance(o, AidStatus) and o.sensor == "vision" and o.fused for o in outs):
+                assert not _w_keys(f), k  # no vision-error state before the first fix
+                empty_checks += 1
+        outs += f.finish()
+        runs[lazy] = (f, outs)
+        if lazy:
+            assert empty_checks >= 5  # the run has a second or more without vision after the start
+    (eager, e_outs), (lazy, l_outs) = runs[False], runs[True]
+    assert lazy.counts["vision"]["fused"] > 50
+    # at the end every node of the window is after the first fix: the same W keys as eager
+    nodes = [n for n in lazy.timeline.nodes if n.committed]
+    assert _w_keys(lazy) == {W(n.index, 0) for n in nodes} and len(_w_keys(eager)) == len(nodes)
+    for kind in (SmoothedState, StateEstimate):
+        a = [o for o in e_outs if isinstance(o, kind)]
+        b = [o for o in l_outs if isinstance(o, kind)]
+        assert [o.t_ns for o in a] == [o.t_ns for o in b] and len(a) > 50
+        dp = max(float(np.abs(x.p_BinN_m - y.p_BinN_m).max()) for x, y in zip(a, b))
+        dv = max(float(np.abs(x.v_BinN_mps - y.v_BinN_mps).max()) for x, y in zip(a, b))
+        assert dp < 1e-6 and dv < 1e-6, (kind.__name__, dp, dv)  # measured ~1e-12
+    # the updates' log (SmootherGraph.update_log, one entry per timed update): before the first
+    # fix the eager window holds one W more per node, at the end the same keys
+    le, ll = list(eager.graph.update_log), list(lazy.graph.update_log)
+    assert len(le) == len(ll) == len(lazy.update_cpu_ms) == len(eager.update_cpu_ms)
+    assert all(a.nodes == b.nodes and a.keys - b.keys == a.nodes and b.reeliminated <= a.reeliminated
+               for a, b in zip(le[:20], ll[:20]))
+    assert le[-1].keys == ll[-1].keys and sum(i.new_w for i in le) == 0
+    assert not le[0].converged and le[-1].converged
+    ga = [o for o in e_outs if isinstance(o, AidStatus) and o.sensor == "vision"]
+    gb = [o for o in l_outs if isinstance(o, AidStatus) and o.sensor == "vision"]
+    assert [(o.t_ns, o.fused) for o in ga] == [(o.t_ns, o.fused) for o in gb]
+    np.testing.assert_allclose([o.test_ratio for o in gb], [o.test_ratio for o in ga], rtol=1e-6)
+
+
+def test_each_camera_begins_its_own_vision_error_chain():
+    """Two cameras (the same mount, the second's fixes copies of the first's from 3 s after its
+    first fix): camera 1's W appears only from its own first fix, and the estimate equals that
+    of W on every node for both cameras (1e-6 m)."""
+    from fusion.graph import W
+
+    res = _late_vision()
+    sc = res.scenario
+    cam = sc.cameras[0].camera
+    fixes = [r for r in res.records if isinstance(r, VisionFix)]
+    t_b = fixes[0].t_ns + 3 * NS
+    copies = [replace(r, camera=cam.name + "_second", arrival_t_ns=r.arrival_t_ns + 1_000_000) for r in fixes if r.t_ns >= t_b]
+    records = sorted(res.records + copies, key=lambda r: getattr(r, "arrival_t_ns", r.t_ns))  # stable
+    runs = {}
+    for lazy in (False, True):
+        # the same linearisation path for both (relinearize_at_start off): the two models are
+        # equal, a forced relinearisation of slightly different iterates would differ by ~1 mm
+        f = NavigationFilter(FusionOptions(vision_bias_from_first_fix=lazy, relinearize_at_start=False),
+                             sc.runway, res.metadata,
+                             {cam.name: cam, cam.name + "_second": cam})  # numbers 0, 1 (sorted names)
+        outs, seen = [], set()
+        for k, r in enumerate(records):
+            outs += f.push(r)
+            if lazy and f.initialised and k % 50 == 0:
+                cams = {(key & ((1 << 56) - 1)) % 16 for key in _w_keys(f)}
+                seen.add(frozenset(cams))
+        outs += f.finish()
+        runs[lazy] = (f, outs)
+    assert {frozenset(), frozenset({0}), frozenset({0, 1})} <= seen  # none, camera 0, both
+    (eager, e_outs), (lazy, l_outs) = runs[False], runs[True]
+    assert lazy.counts["vision"]["fused"] > len(fixes) + len(copies) // 2  # both cameras' fixes fused
+    nodes = [n for n in lazy.timeline.nodes if n.committed]
+    assert _w_keys(lazy) == {W(n.index, j) for n in nodes for j in (0, 1)} == _w_keys(eager)
+    a = [o for o in e_outs if isinstance(o, SmoothedState)]
+    b = [o for o in l_outs if isinstance(o, SmoothedState)]
+    assert [o.t_ns for o in a] == [o.t_ns for o in b] and len(a) > 50
+    assert max(float(np.abs(x.p_BinN_m - y.p_BinN_m).max()) for x, y in zip(a, b)) < 1e-6
+
+
+def test_late_fixes_before_the_first_one_extend_the_vision_error_chain_back(monkeypatch):
+    """Delayed arrival around the camera's first fixes: a fix older than the chain's first node
+    arrives after it; the chain is extended back to the fix's node (W on committed nodes,
+    random walks on committed intervals, the committed prior removed and re-added there). The
+    estimate equals that of ``W`` on every node from the start fed the same arrival order (the
+    same model: to 1e-6 m), and agrees with the in-order run as the other shuffled-arrival tests
+    (within 5 mm here: seed 2 differs by 2.0 mm with ``W`` on every node too, the
+    linearisation history of the GNSS start; the other seeds 0.3-0.4 mm)."""
+    from fusion.graph import SmootherGraph, W
+
+    extensions = []
+    original = SmootherGraph.cover_vision_error
+
+    def counted(self, timeline, node, j):
+        start = self._w_start.get(j)
+        if start is not None and node.t_ns < start:
+            extensions.append((node.t_ns, start, self._w_prior[j][1] is not None))
+        return original(self, timeline, node, j)
+
+    monkeypatch.setattr(SmootherGraph, "cover_vision_error", counted)
+    res = _late_vision()
+    # one linearisation path (relinearize_at_start off) for the model-equality checks below
+    opts = FusionOptions(relinearize_at_start=False)
+    ref_f, ref_outs = _run(res, opts)
+    assert not extensions  # in order: the first fix begins the chain, nothing older comes
+    for seed in (1, 2, 3):
+        ref_f, f, outs, dp, dth = _shuffled_case(seed, opts, (res, ref_f, ref_outs))
+        assert dp < 5e-3 and dth < 0.01, (seed, dp, dth)
+        nodes = [n for n in ref_f.timeline.nodes if n.committed]
+        by_t = {n.t_ns: n for n in f.timeline.nodes if n.committed}
+        dw = max(float(np.abs(ref_f.graph.value(n).wb[0] - f.graph.value(by_t[n.t_ns]).wb[0]).max())
+                 for n in nodes)
+        assert dw < 0.05, dw  # 0.02 with seed 2 (as with W on every node), else < 0.01
+        assert _w_keys(f) == {W(n.index, 0) for n in by_t.values()}
+        n_ext = len(extensions)
+        _, e, e_outs, _, _ = _shuffled_case(seed, replace(opts, vision_bias_from_first_fix=False),
+                                            (res, ref_f, ref_outs))
+        assert len(extensions) == n_ext  # W on every node: never extended
+        a = [o for o in e_outs if isinstance(o, SmoothedState)]
+        b = [o for o in outs if isinstance(o, SmoothedState)]
+        assert [o.t_ns for o in a] == [o.t_ns for o in b] and len(a) > 50
+        assert max(float(np.abs(x.p_BinN_m - y.p_BinN_m).max()) for x, y in zip(a, b)) < 1e-6
+        e_by_t = {n.t_ns: n for n in e.timeline.nodes if n.committed}
+        assert max(float(np.abs(e.graph.value(e_by_t[t]).wb[0] - f.graph.value(n).wb[0]).max())
+                   for t, n in by_t.items()) < 1e-6
+    assert extensions, "no late fix before the chain's first node in these seeds"
+    assert any(committed for *_, committed in extensions)  # a committed prior was moved back
+
+
 def test_bad_input_is_rejected_counted_and_logged(noisy_short, caplog):
     res, _, _ = noisy_short
     sc = res.scenario
@@ -326,6 +477,50 @@ def test_gtsam_exception_is_reported_and_the_smoother_recovers(noiseless, monkey
     assert resets and "injected" in resets[0].message and "restarted" in resets[0].message
     assert sum(c["rejected"].get("smoother_error", 0) for c in f.counts.values()) > 0
     t_fail = resets[0].t_ns
+    later = [o for o in outs if isinstance(o, StateEstimate) and o.t_ns > t_fail + 2 * NS]
+    dp, dth = _errors(later, res, StateEstimate)
+    assert len(dp) > 1000 and dp.max() < 0.01 and dth.max() < 0.01
+
+
+def test_a_failed_update_with_the_first_vision_fix_drops_its_vision_error_chain():
+    """The update carrying a camera's first fix (the chain's prior) fails: the restart drops the
+    chain with the batch's factors (its fixes are counted ``smoother_error``); the next fix
+    begins it again, with the prior propagated from the initialisation, and the run stays
+    exact (noiseless) with W from that fix on."""
+    from fusion.graph import W
+
+    res = simulate(_scenario(520.0, noise=False))
+    sc = res.scenario
+    f = NavigationFilter(FusionOptions(), sc.runway, res.metadata, {c.camera.name: c.camera for c in sc.cameras})
+    outs, recs, k = [], res.records, 0
+    while not (f.initialised and f.graph.batch.w_priors):
+        outs += f.push(recs[k])
+        k += 1
+    assert not _w_keys(f)  # the first fix is queued, nothing of W in the smoother yet
+    smoother = f.graph.smoother
+
+    class Failing:
+        def __getattr__(self, name):
+            return getattr(smoother, name)
+
+        def update(self, *args):
+            raise RuntimeError("Indeterminate linear system detected (injected)")
+
+    f.graph.smoother = Failing()
+    while not any(isinstance(o, FilterEvent) and o.kind == "smoother_reset" for o in outs):
+        outs += f.push(recs[k])
+        k += 1
+    assert "restarted" in [o for o in outs if isinstance(o, FilterEvent) and o.kind == "smoother_reset"][0].message
+    assert not f.graph._w_start and not _w_keys(f)  # the chain went with the failed batch
+    assert f.counts["vision"]["rejected"].get("smoother_error", 0) >= 1
+    t_fail = f.clock_ns
+    for r in recs[k:]:
+        outs += f.push(r)
+    outs += f.finish()
+    nodes = [n for n in f.timeline.nodes if n.committed]
+    assert _w_keys(f) == {W(n.index, 0) for n in nodes}  # begun again by the later fixes
+    assert f.graph._w_ref[0][0] == _init_time(outs)[0]  # its reference: still the initialisation
+    assert f.counts["vision"]["fused"] > 50
     later = [o for o in outs if isinstance(o, StateEstimate) and o.t_ns > t_fail + 2 * NS]
     dp, dth = _errors(later, res, StateEstimate)
     assert len(dp) > 1000 and dp.max() < 0.01 and dth.max() < 0.01

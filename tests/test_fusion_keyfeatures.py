@@ -6,11 +6,11 @@ The key-features factor is exact at the truth and carries the pose fix's informa
 (``tests/test_fusion_factors.py``), but one Gauss-Newton step of it is exact only to second order
 in the linearisation point's error, where the pose factor's step is exact from anywhere. The
 filter starts from the GNSS initialisation (attitude from levelling, yaw from the ground track:
-4.5 deg off here), and the smoother checks relinearisation every 10th update, on a walk from the
-newest node that stops at the first two nodes without a delta above threshold: the first nodes
-stay linearised at the initial attitude (their delta of 4.5 deg is never checked) until they leave
-the window, and their marginal carries that error into the estimate, which decays over ~10 s
-(docs/fusion.md, "Noiseless"). With finer relinearisation thresholds the walk reaches them.
+4.5 deg off here); ISAM2's partial relinearisation check (every 10th update, walking from the
+newest node) would leave the first nodes linearised at the initial attitude until they leave the
+window, 3-7 cm off for ~10 s. The first updates after a start relinearise every variable
+(``FusionOptions.relinearize_at_start``, default), which makes the run exact (docs/fusion.md,
+"Noiseless"); finer relinearisation thresholds reach the same from the first check on.
 """
 from __future__ import annotations
 
@@ -40,12 +40,13 @@ def _noiseless():
 
 
 @functools.lru_cache(maxsize=4)
-def _run(attachment: str, relinearize_threshold: float):
+def _run(attachment: str, relinearize_threshold: float, at_start: bool = True):
     res = _noiseless()
     sc = res.scenario
     options = FusionOptions(vision_coupling=VisionCoupling.KEY_FEATURES,
                             vision_attachment=Attachment(attachment),
-                            relinearize_threshold=relinearize_threshold)
+                            relinearize_threshold=relinearize_threshold,
+                            relinearize_at_start=at_start)
     cameras = {c.camera.name: c.camera for c in sc.cameras}
     f = NavigationFilter(options, sc.runway, res.metadata, cameras)
     outs = []
@@ -70,8 +71,8 @@ def _errors_after(outs, res, kind, settle_s: float) -> tuple[np.ndarray, np.ndar
     return np.array(dp), np.array(dth)
 
 
-def _check_exact(attachment: str, relinearize_threshold: float) -> None:
-    res, f, outs = _run(attachment, relinearize_threshold)
+def _check_exact(attachment: str, relinearize_threshold: float, at_start: bool = True) -> None:
+    res, f, outs = _run(attachment, relinearize_threshold, at_start)
     (how,) = [o.message for o in outs if isinstance(o, FilterEvent) and o.kind == "initialised"]
     assert "GNSS" in how  # the start the issue's figures are of
     assert f.counts["vision"]["fused"] > 100
@@ -84,21 +85,19 @@ def _check_exact(attachment: str, relinearize_threshold: float) -> None:
 
 @pytest.mark.parametrize("attachment", ["split", "predict"])
 def test_noiseless_key_features_run_within_the_target_with_fine_relinearisation(attachment):
-    """``relinearize_threshold = 0.05`` (pose 1e-3 rad / 0.05 m): the first nodes are
+    """ISAM2's check only (``relinearize_at_start`` off) with ``relinearize_threshold = 0.05``
+    (pose 1e-3 rad / 0.05 m): the first nodes are
     relinearised at the first check (t = 1 s) and every smoothed node after 2 s is within
     1 cm / 0.01 deg (measured: split 6e-5 m / 5e-5 deg, predict 5.7e-3 m / 1.5e-3 deg: the
     nodes made in the first second keep their sub-threshold linearisation points)."""
-    _check_exact(attachment, 0.05)
+    _check_exact(attachment, 0.05, at_start=False)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "default relinearisation: the first nodes stay linearised at the GNSS initialisation's "
-    "attitude (docs/fusion.md, 'Noiseless'); measured after 2 s: split 0.028 m / 0.017 deg, "
-    "predict 0.072 m / 0.0096 deg. Remove this mark when the smoother checks relinearisation on "
-    "the first updates after a (re)start (fusion.graph.FixedLagIsam2.update)"))
 @pytest.mark.parametrize("attachment", ["split", "predict"])
 def test_noiseless_key_features_run_gives_the_truth_back(attachment):
-    """The defaults (``relinearize_threshold = 0.5``)."""
+    """The defaults (``relinearize_threshold = 0.5``): exact because the first updates after
+    the start relinearise every variable (``fusion.graph.FixedLagIsam2.update``); before that,
+    2 s after the start, split 0.028 m / 0.017 deg, predict 0.072 m / 0.0096 deg."""
     _check_exact(attachment, FusionOptions().relinearize_threshold)
 
 
