@@ -360,15 +360,24 @@ def test_pose_recovered_from_any_rendered_view_in_the_approach_cone(
     assert np.degrees(np.linalg.norm(so3_log(d.R_CtoR.T @ R))) < 0.3
 
 
-@pytest.mark.xfail(strict=True, reason="open (found by the property test above, 2026-12-14): at "
-                   "the cone's near, flat corner (120 m, 2.5 deg glide, aim at the threshold, "
-                   "|lateral| >= 1.5 m) stages 1-3 give one bar candidate where the matcher needs "
-                   "two; 125 m or 2.7 deg detect (with two candidates of six bars: docs/vision.md)")
-def test_the_cones_near_flat_corner_is_detected(narrow_detector):
-    R, p = approach_pose(120.0, 2.5, 1.5, 0.0, 0.0)
-    img, _, _ = render_marker_image(NARROW, MARKER, R, p, seed=0)
+@pytest.mark.parametrize("lateral_m", [-1.5, 1.5, 3.0])
+@pytest.mark.parametrize("seed", [0, 3])
+def test_the_cones_near_flat_corner_is_detected(narrow_detector, lateral_m, seed):
+    """Found by the property test above (2026-12-14): 120 m, 2.5 deg glide, aim at the
+    threshold, |lateral| >= 1.5 m gave one bar candidate. The transposed scan's near and far
+    edges ran on into the bars' slanting sides (bent chains, now split into their straight
+    pieces) and the matcher charged the axes' perspective convergence (docs/vision.md, open
+    findings, 2026-12-15)."""
+    distance_m = 120.0
+    R, p = approach_pose(distance_m, 2.5, lateral_m, 0.0, 0.0)
+    img, _, _ = render_marker_image(NARROW, MARKER, R, p, seed=seed)
     d = narrow_detector.detect(img)
     assert d.detected, d.reason
+    assert d.n_candidates >= 4 and d.n_bars == 6
+    tol = 0.3 * (distance_m / 100.0) ** 2  # as the property test above
+    assert abs(d.p_CinR_m[1] - p[1]) < tol and abs(d.p_CinR_m[0] - p[0]) < tol
+    assert abs(d.p_CinR_m[2] - p[2]) < 2 * tol
+    assert np.degrees(np.linalg.norm(so3_log(d.R_CtoR.T @ R))) < 0.3
 
 
 def test_ippe_gives_the_true_pose_among_its_two():

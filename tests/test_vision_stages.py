@@ -120,6 +120,94 @@ def test_branch_is_pruned_to_the_longer_straight_part():
     assert np.allclose(seg.p1_px[0, 0], 80.0, atol=1e-6)
 
 
+def _seg_set(seg):
+    return sorted((round(float(a[0]), 3), round(float(a[1]), 3), round(float(b[0]), 3),
+                   round(float(b[1]), 3)) for a, b in zip(seg.p0_px, seg.p1_px))
+
+
+def test_a_bent_chain_is_split_into_its_straight_pieces():
+    # the transposed scan of a close bar: the near edge (20 columns at row 40) continues into a
+    # slanting side edge of the same polarity (12 columns, 1.5 px per column): an L with one
+    # point per scan line, which never branches
+    lines = list(range(10, 30)) + list(range(30, 42))
+    pos = [40.0] * 20 + [40.0 - 1.5 * (k - 29) for k in range(30, 42)]
+    pts = _points(EdgeKind.BOTTOM, lines, pos)
+    seg = chain_segments(pts)
+    assert len(seg) == 2
+    # scan line i is image column 1 + 2 i; the near edge from column 21 to 59 at y = 40
+    near = np.nonzero(np.abs(seg.p0_px[:, 1] - seg.p1_px[:, 1]) < 1e-6)[0]
+    assert near.size == 1
+    assert np.allclose([seg.p0_px[near[0]], seg.p1_px[near[0]]], [[21.0, 40.0], [59.0, 40.0]])
+    assert seg.n_points[near[0]] == 20
+    side = 1 - near[0]
+    assert np.allclose([seg.p0_px[side], seg.p1_px[side]], [[61.0, 38.5], [83.0, 22.0]])
+    # without the split, the least-squares pruning keeps one line through the L, neither piece
+    one = chain_segments(pts, ChainOptions(split_rounds=0))
+    assert len(one) == 1 and not np.allclose(one.p0_px[0, 1], one.p1_px[0, 1], atol=0.5)
+
+
+def test_a_chain_along_several_bars_gives_a_segment_per_piece():
+    # far edges of two bars (y = 20, columns 21-45 and 79-105, the side's last point on it)
+    # joined through side edges and the runway's start line (y = 30): a U-shaped path; the
+    # collinear far edges are two segments, the start line a third
+    lines, pos = [], []
+    for k in range(10, 23):  # far edge of bar A
+        lines.append(k), pos.append(20.0)
+    for k in range(23, 28):  # side down to the start line
+        lines.append(k), pos.append(20.0 + 2.0 * (k - 22))
+    for k in range(28, 35):  # start line between the bars
+        lines.append(k), pos.append(30.0)
+    for k in range(35, 40):  # side up
+        lines.append(k), pos.append(30.0 - 2.0 * (k - 34))
+    for k in range(40, 53):  # far edge of bar B
+        lines.append(k), pos.append(20.0)
+    seg = chain_segments(_points(EdgeKind.TOP, lines, pos, (80, 200)))
+    got = _seg_set(seg)
+    assert (21.0, 20.0, 45.0, 20.0) in got and (79.0, 20.0, 105.0, 20.0) in got
+    assert (55.0, 30.0, 69.0, 30.0) in got
+    assert all(not (a < 60 < c and b == 20.0) for a, b, c, _ in got)  # no segment over the gap
+
+
+def test_straight_chains_are_not_touched_by_the_split():
+    rng = np.random.default_rng(3)
+    lines, pos = [], []
+    for c in range(8):  # straight noisy chains far apart, a few outliers each
+        ln = np.arange(5, 5 + int(rng.integers(6, 40)))
+        p = 20.0 + 22.0 * c + rng.uniform(-0.8, 0.8) * (ln - 5) / 4 + rng.normal(0, 0.2, ln.size)
+        p[rng.integers(0, ln.size, 2)] += 1.6
+        lines.extend(ln), pos.extend(p)
+    order = np.lexsort((pos, lines))
+    pts = _points(EdgeKind.LEFT, np.asarray(lines)[order], np.asarray(pos)[order], (80, 400))
+    a, b = chain_segments(pts), chain_segments(pts, ChainOptions(split_rounds=0))
+    assert len(a) == len(b) == 8
+    for f in ("p0_px", "p1_px", "n_points", "strength", "rms_px"):
+        assert np.array_equal(getattr(a, f), getattr(b, f))
+
+
+@given(seed=st.integers(0, 10_000), n_chains=st.integers(1, 8))
+def test_compiled_branch_vote_equals_its_numpy_reference(seed, n_chains):
+    from vision.chains import _vote_reference
+    from vision.kernels import branch_vote
+
+    rng = np.random.default_rng(seed)
+    sizes = rng.integers(2, 40, n_chains)
+    n = int(sizes.sum())
+    t = np.round(rng.uniform(0, 100, n) * 2) / 2  # repeated values: zero-length pairs occur
+    x = np.round(rng.uniform(0, 30, n) * 4) / 4
+    order = rng.permutation(n).astype(np.int64)
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+    k = 10
+    ks = np.minimum(k, sizes).astype(np.int64)
+    samp = np.where(np.arange(k)[None] < ks[:, None],
+                    np.minimum(rng.integers(0, 40, (n_chains, k)), (sizes - 1)[:, None]), 0)
+    w0 = rng.uniform(0, 1, n)
+    w_ref, w_got = w0.copy(), w0.copy()
+    _vote_reference(t, x, order, starts, sizes, samp, ks, 1.0, w_ref)
+    branch_vote(t, x, order, starts, sizes.astype(np.int64), samp.astype(np.int64), ks, 1.0,
+                w_got)
+    assert np.array_equal(w_ref, w_got)
+
+
 def test_transposed_kinds_map_back_to_image_coordinates():
     lines = np.arange(10, 20)
     seg = chain_segments(_points(EdgeKind.TOP, lines, np.full(10, 33.0)))
@@ -236,6 +324,61 @@ def test_too_few_bars_are_rejected():
     assert gap.accepted and gap.assignment.tolist() == [0, -1, 1, -1, -1, 2]
 
 
+def test_direction_term_follows_the_vanishing_point():
+    from vision.matching import direction_cos
+
+    # bars on the ground under a homography: their sides and axes meet at one vanishing point,
+    # so every bar's axis points at every other bar's side-line vanishing point (cos 1), while
+    # the axes themselves are far from parallel at this close, shallow view
+    cam = small_camera()
+    R, p = approach_pose(40.0, 2.5, 1.5, 0.0, 0.0)
+    uv = project_inR(cam.intrinsics.K, R, p, MARKER.corners_inR_m().reshape(-1, 3))
+    c = uv.reshape(-1, 4, 2)
+    cos = direction_cos(c)
+    assert np.allclose(cos, 1.0, atol=1e-9)
+    axis = 0.5 * (c[:, 2] + c[:, 3]) - 0.5 * (c[:, 0] + c[:, 1])
+    axis /= np.linalg.norm(axis, axis=1)[:, None]
+    assert np.min(np.abs(axis @ axis.T)) < 0.9  # the seed's parallel-axis term would charge this
+    # parallelograms (sides parallel: the vanishing point at infinity) give the angle between the
+    # axes: bar 1 sheared by atan(0.5) against the upright bar 0
+    par = np.array([[[0, 10], [4, 10], [4, 0], [0, 0]], [[20, 10], [24, 10], [29, 0], [25, 0]]],
+                   float)
+    cos = direction_cos(par)
+    assert cos[0, 1] == pytest.approx(np.cos(np.arctan(0.5)), abs=1e-12)
+    assert cos[1, 0] == pytest.approx(np.cos(np.arctan(0.5)), abs=1e-12)
+    assert cos[0, 0] == pytest.approx(1.0) and cos[1, 1] == pytest.approx(1.0)
+    # a bar whose sides meet at a known point V: the cos at another bar is that of the angle
+    # between its axis and the direction to V
+    v = np.array([10.0, -100.0])
+    quad = np.array([[[0, 10], [8, 10], [0, 0], [0, 0]], [[30, 10], [34, 10], [34, 0], [30, 0]]],
+                    float)
+    quad[0, 3] = quad[0, 0] + 0.1 * (v - quad[0, 0])  # FL on NL -> V
+    quad[0, 2] = quad[0, 1] + 0.1 * (v - quad[0, 1])  # FR on NR -> V
+    d = v - np.array([32.0, 10.0])  # from bar 1's near-edge midpoint
+    expected = abs(d @ [0.0, -1.0]) / np.linalg.norm(d)
+    assert direction_cos(quad)[0, 1] == pytest.approx(expected, abs=1e-12)
+
+
+def test_close_shallow_marker_pays_nothing_for_converging_axes():
+    # the view of tests/test_vision.py's near, flat corner at half the distance: the middle
+    # bars' axes differ by 62 deg, and the seed's parallel-axis term charged the route 0.42;
+    # exact bars pay no direction cost at all now
+    cam = small_camera()
+    R, p = approach_pose(60.0, 2.5, 1.5, 0.0, 0.0)
+    uv = project_inR(cam.intrinsics.K, R, p, MARKER.corners_inR_m().reshape(-1, 3))
+    q = _quads(uv.reshape(-1, 4, 2))
+    m = match_marker(q, XC, WB)
+    assert m.accepted and m.assignment.tolist() == list(range(6))
+    free = match_marker(q, XC, WB, MatchOptions(w_direction=0.0))
+    assert m.cost == pytest.approx(free.cost, abs=1e-9)
+    c = q.corners_px
+    axis = 0.5 * (c[:, 2] + c[:, 3]) - 0.5 * (c[:, 0] + c[:, 1])
+    axis /= np.linalg.norm(axis, axis=1)[:, None]
+    cosd = np.sum(axis[:-1] * axis[1:], axis=1)
+    assert np.degrees(np.arccos(cosd.min())) > 60.0
+    assert 0.1 * np.sum(1.0 / cosd**2 - 1.0) > 0.4
+
+
 def test_no_candidates():
     m = match_marker(Quads.empty(), XC, WB)
     assert not m.accepted and m.reason == "no bar candidates"
@@ -312,6 +455,7 @@ def test_reading_order_puts_the_reading_showing_more_bars_first():
 
 @pytest.mark.parametrize("make", [
     lambda: ChainOptions(link_px=0), lambda: ChainOptions(min_points=1),
+    lambda: ChainOptions(split_rounds=-1), lambda: ChainOptions(split_rounds=1.5),
     lambda: MatchOptions(w_ratio=-1.0), lambda: MatchOptions(min_matched=0),
     lambda: RefineOptions(min_points=1), lambda: RefineOptions(corner_frac=0.6),
 ])

@@ -101,14 +101,20 @@ def test_bad_arguments_are_refused():
         synthetic_view(cam, mk, noise_sigma=-1.0)
 
 
-@pytest.mark.xfail(strict=True, reason="open finding (issue 4): close and shallow, the bars' "
-                   "sides slant strongly in the image and stages 1-3 give too few candidates; "
-                   "the same views at 5 deg are found (docs/vision.md, open findings)")
 def test_close_shallow_views_of_the_wide_camera_are_detected():
+    """Open until 2026-12-15 (docs/vision.md, open findings): the bars' sides slant strongly in
+    the image, the transposed scan's near and far edges ran on into them (bent chains, now
+    split into their straight pieces) and the matcher charged the axes' convergence."""
     cam, mk = load_camera("sztaki-wide"), load_marker("septfonds")
     det = MarkerDetector(cam, mk)
     for fill in (0.25, 0.3, 0.35):  # 87, 72, 62 m on a 3 deg path
-        assert det.detect(synthetic_view(cam, mk, fill=fill, glide_deg=3.0).image).detected, fill
+        v = synthetic_view(cam, mk, fill=fill, glide_deg=3.0)
+        d = det.detect(v.image)
+        assert d.detected, (fill, d.reason)
+        distance_m = -v.p_CinR_m[2]
+        assert np.linalg.norm(d.p_CinR_m - v.p_CinR_m) < 1e-3 * distance_m, fill
+        dR = d.R_CtoR.T @ v.R_CtoR
+        assert math.degrees(math.acos(min(1.0, (np.trace(dR) - 1) / 2))) < 0.05, fill
 
 
 def test_the_same_close_views_at_5_deg_are_detected():

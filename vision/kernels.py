@@ -20,7 +20,9 @@ where stages 2-6 spent their time (docs/vision.md, "Speed"):
 * :func:`homography_lsq` -- the homography of the corners (as ``cv2.findHomography(.., 0)``),
 * :func:`pnp_gauss_newton` -- stage 6 planar PnP iterations,
 * :func:`match_dp` -- stage 4 dynamic programme,
-* :func:`sorted_components` -- stage 2 chain labels.
+* :func:`sorted_components` -- stage 2 chain labels,
+* :func:`branch_vote` -- stage 2 main-branch vote (numpy reference
+  :func:`vision.chains._vote_reference`).
 
 Each computes what the numpy (or OpenCV) formulation it replaced computed, with the same
 formulas; ``tests/test_vision_fast_paths.py`` checks them against such references.
@@ -36,7 +38,7 @@ import numpy as np
 __all__ = ["edge_points", "box_sums", "bar_contrasts", "column_extrema", "finish_extrema",
            "clamping", "nearest_pairs", "side_line_samples", "side_line_fit", "side_table",
            "fit_lines", "line_corners", "pnp_gauss_newton", "match_dp", "warm_up",
-           "sorted_components", "homography_lsq"]
+           "sorted_components", "homography_lsq", "branch_vote"]
 
 
 @numba.njit(cache=True, nogil=True)
@@ -748,6 +750,55 @@ def sorted_components(ks: np.ndarray, stride: int, link_px: int):
 
 
 @numba.njit(cache=True, nogil=True)
+def branch_vote(t: np.ndarray, x: np.ndarray, order: np.ndarray, starts: np.ndarray,
+                n_c: np.ndarray, samp: np.ndarray, ks: np.ndarray, prune_px: float,
+                w: np.ndarray) -> None:
+    """The line vote of :func:`vision.chains._main_branch`, in place on ``w`` (numpy reference
+    :func:`vision.chains._vote_reference`, the same formulas): chain ``c`` is the points
+    ``order[starts[c]:starts[c] + n_c[c]]``; each pair ``a < b`` of its first ``ks[c]`` samples
+    ``samp[c]`` (in ``np.triu_indices`` order) is a line hypothesis, the first with the most
+    points within ``prune_px`` wins, and ``w`` of the chain's points is 1 on it, 0 off it (left
+    as it was when no pair spans a line)."""
+    k = samp.shape[1]
+    for c in range(starts.shape[0]):
+        s0 = starts[c]
+        n = n_c[c]
+        best = -1
+        bt0 = 0.0
+        bx0 = 0.0
+        bnt = 0.0
+        bnx = 0.0
+        for a in range(k):
+            for b in range(a + 1, k):
+                if a >= ks[c] or b >= ks[c]:
+                    continue
+                p0 = order[s0 + samp[c, a]]
+                p1 = order[s0 + samp[c, b]]
+                dt = t[p1] - t[p0]
+                dx = x[p1] - x[p0]
+                nrm = np.hypot(dt, dx)
+                if not nrm > 0:
+                    continue
+                nt = -dx / nrm
+                nx = dt / nrm
+                t0 = t[p0]
+                x0 = x[p0]
+                votes = 0
+                for i in range(n):
+                    m = order[s0 + i]
+                    if abs((t[m] - t0) * nt + (x[m] - x0) * nx) <= prune_px:
+                        votes += 1
+                if votes > best:
+                    best = votes
+                    bt0, bx0, bnt, bnx = t0, x0, nt, nx
+        if best < 0:
+            continue
+        for i in range(n):
+            m = order[s0 + i]
+            w[m] = 1.0 if abs((t[m] - bt0) * bnt + (x[m] - bx0) * bnx) <= prune_px else 0.0
+
+
+@numba.njit(cache=True, nogil=True)
 def match_dp(C: np.ndarray, back: np.ndarray, unary: np.ndarray, base: np.ndarray,
              later: np.ndarray, delta: np.ndarray, wm: np.ndarray, u: np.ndarray,
              ratios: np.ndarray, missing_penalty: float, w_ratio: float,
@@ -1056,4 +1107,6 @@ def warm_up() -> None:
              np.zeros((1, 1)), np.zeros((1, 1), np.bool_), np.zeros((1, 1, 2)), np.ones((1, 1)),
              np.ones((1, 2)), np.ones((2, 2)), 0.6, 1.0, 1)
     sorted_components(np.arange(3, dtype=np.int64), 10, 1)
+    i2 = np.zeros((1, 2), np.int64)
+    branch_vote(f1, f1, i1, i1, i1, i2, i1, 1.0, np.ones(1))
     _warm = True

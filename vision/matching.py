@@ -11,7 +11,11 @@ missing). The cost of a route is the sum of
   ``w_unequal * ((dLR / LR)^2 + (dTB / TB)^2)`` (unequal opposite sides);
 * per succession of candidates ``i -> j`` placed at pattern positions ``a < b``:
   ``w_size * ((dw / w)^2 + (dh / h)^2)`` (unequal widths and heights in the image),
-  ``w_direction * (1 / cos^2(angle) - 1)`` (angle between the two bars' long axes), and
+  ``w_direction * (1 / cos^2(angle) - 1)``, the angle the smaller of the seed's (between the
+  two bars' long axes) and the perspective one (between a bar's long axis and the direction
+  from it to the other bar's vanishing point, the intersection of that bar's side lines: the
+  bars are parallel on the ground, so their axes converge there; the larger of both ways,
+  :func:`direction_cos`), and
   ``w_ratio * |c_j - c_i - D_ab u_i|^2 / D_ab^2`` with ``D_ab = R_WD(a, b) * (w_i + w_j) / 2``:
   the ``R_WD`` term of the seed (distance / width of the top-view pattern), written as the
   vector of figure 5 -- the next bar's near-edge midpoint ``c_j`` is expected ``R_WD`` widths
@@ -33,7 +37,7 @@ import numpy as np
 from vision.kernels import match_dp
 from vision.quads import Quads
 
-__all__ = ["MatchOptions", "Match", "match_marker", "pattern_ratios"]
+__all__ = ["MatchOptions", "Match", "match_marker", "pattern_ratios", "direction_cos"]
 
 
 @dataclass(frozen=True)
@@ -44,8 +48,12 @@ class MatchOptions:
         w_beyond: weight of the beyond-corners term (default 1).
         w_unequal: weight of the unequal-opposite-sides term (default 1).
         w_size: weight of the unequal-consecutive-sizes term (default 0.5).
-        w_direction: weight of the direction-difference term (default 0.1; under perspective the
-            bars' long axes converge, so this term is kept weak).
+        w_direction: weight of the direction-difference term (default 0.1). The term charges
+            the smaller of the angle between the two bars' axes and the angle between each
+            bar's axis and the other bar's side-line vanishing point, so the axes'
+            convergence under perspective is not charged (it was, as the angle between the
+            axes alone, until 2026-12-15: 74 deg between the middle bars of a close, shallow
+            view cost 1.2 per succession, docs/vision.md).
         w_ratio: weight of the R_WD term (default 4).
         missing_penalty: cost of a missing bar (default 0.6).
         max_cost_per_bar: the match is rejected above this cost (without missing penalties) per
@@ -103,6 +111,43 @@ def pattern_ratios(x_centre_m: np.ndarray, width_m: np.ndarray) -> np.ndarray:
     return (x[None, :] - x[:, None]) / (0.5 * (w[:, None] + w[None, :]))
 
 
+def direction_cos(corners_px: np.ndarray) -> np.ndarray:
+    """(M, M) ``|cos|`` of the angle between bar ``j``'s long axis (near-edge midpoint to
+    far-edge midpoint) and the line from its near-edge midpoint to the vanishing point of bar
+    ``i``'s side lines (``NL FL`` and ``NR FR``), for corners (M, 4, 2) NL, NR, FR, FL.
+
+    The vanishing point is homogeneous (in coordinates centred on bar ``i``'s near-edge
+    midpoint, unit norm), so sides that are parallel in the image (a distant marker) give their
+    common direction, and the term becomes the seed's angle between parallel axes; 1 where the
+    direction is undefined (degenerate sides, or bar ``j`` at bar ``i``'s vanishing point).
+    """
+    c = np.asarray(corners_px, np.float64)
+    near_mid = 0.5 * (c[:, 0] + c[:, 1])
+    axis = 0.5 * (c[:, 2] + c[:, 3]) - near_mid
+    # side lines through (NL, FL) and (NR, FR), centred on the near-edge midpoint:
+    # l = p x q = (py - qy, qx - px, px qy - qx py) for homogeneous (x, y, 1)
+    p = c[:, [0, 1]] - near_mid[:, None, :]  # (M, 2 sides, 2)
+    q = c[:, [3, 2]] - near_mid[:, None, :]
+    la, lb = p[..., 1] - q[..., 1], q[..., 0] - p[..., 0]
+    lc = p[..., 0] * q[..., 1] - q[..., 0] * p[..., 1]
+    # their intersection (the vanishing point), homogeneous, unit norm
+    vx = lb[:, 0] * lc[:, 1] - lc[:, 0] * lb[:, 1]
+    vy = lc[:, 0] * la[:, 1] - la[:, 0] * lc[:, 1]
+    vw = la[:, 0] * lb[:, 1] - lb[:, 0] * la[:, 1]
+    nv = np.maximum(np.sqrt(vx * vx + vy * vy + vw * vw), 1e-300)
+    vx, vy, vw = vx / nv, vy / nv, vw / nv
+    # from bar j's near-edge midpoint (in bar i's coordinates) towards bar i's vanishing point
+    ox = near_mid[None, :, 0] - near_mid[:, None, 0]  # (i, j)
+    oy = near_mid[None, :, 1] - near_mid[:, None, 1]
+    dx = vx[:, None] - ox * vw[:, None]
+    dy = vy[:, None] - oy * vw[:, None]
+    dot = np.abs(dx * axis[None, :, 0] + dy * axis[None, :, 1])
+    den = np.sqrt(dx * dx + dy * dy) * np.hypot(axis[:, 0], axis[:, 1])[None, :]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cos = np.where(den > 1e-12, dot / den, 1.0)
+    return np.clip(np.nan_to_num(cos, nan=1.0), 0.0, 1.0)
+
+
 def _geometry(q: Quads):
     c = q.corners_px
     near_mid = 0.5 * (c[:, 0] + c[:, 1])
@@ -142,7 +187,11 @@ def match_marker(quads: Quads, x_centre_m, width_m, options: MatchOptions = Matc
     hm = 0.5 * (h_img[:, None] + h_img[None, :])
     size = (((w_img[:, None] - w_img[None, :]) / wm) ** 2
             + ((h_img[:, None] - h_img[None, :]) / hm) ** 2)
-    cosd = np.clip(np.abs(axis @ axis.T), 1e-6, 1.0)
+    # the direction term: the smaller of the axes' angle (the seed's: parallel bars, what a
+    # distant marker's bars a few px tall allow) and the angle to the other bar's vanishing
+    # point (perspective: the axes of close bars converge there)
+    cos_vp = direction_cos(quads.corners_px[idx])
+    cosd = np.clip(np.maximum(np.abs(axis @ axis.T), np.minimum(cos_vp, cos_vp.T)), 1e-6, 1.0)
     base = o.w_size * size + o.w_direction * (1.0 / cosd**2 - 1.0)
     later = np.triu(np.ones((m, m), bool), k=1)  # j after i in the x order
     delta = near_mid[None, :, :] - near_mid[:, None, :]  # (i, j, 2)
