@@ -375,7 +375,7 @@ class EkfFilter:
         else:
             self._status(Sensor.OTHER, record, np.zeros(0), np.zeros((0, 0)), math.nan, False,
                          Reason.UNSUPPORTED, type(record).__name__)
-        self._watch_aids()
+        self._watch_aids(record)
         return self._out
 
     def _note(self, message: str) -> None:
@@ -443,10 +443,27 @@ class EkfFilter:
         fb, wb = mon.bridge(f, w)
         return replace(s, f_BinB_mps2=fb, omega_BinB_radps=wb)
 
-    def _watch_aids(self) -> None:
+    def _watch_aids(self, record: Any = None) -> None:
         """The consequence check (``fusion.imu_monitor.AidRejectionMonitor``) on this push's
         aid statuses: the IMU is the suspect; restart; after ``consequence_limit`` trips the IMU
-        noise and bias priors are inflated."""
+        noise and bias priors are inflated. A vision fix goes to the rate check
+        (``ImuMonitor.vision_fix``): a gyro rate error against the camera raises the gyro's bias
+        prior and restarts from the aids, as in ``NavigationFilter``."""
+        if isinstance(record, VisionFix) and record.camera in self.cameras:
+            mo = self.options.fusion.imu_monitor
+            rate = self._imu_mon.vision_fix(
+                record.camera, record.t_ns, record.q_CtoR_wxyz, record.cov_pose,
+                self.options.fusion.vision.sigma_scale ** 2,
+                np.asarray(self.cameras[record.camera].extrinsics.R_BtoC, float),
+                self._nominal_imu_noise.gyro_bias_prior)
+            if rate is not None:
+                self.imu_noise = bridge_noise(self.imu_noise, mo, (), bias_priors=("gyro",))
+                self._out.append(FilterEvent(rate.t_ns, "imu_rate_error", (
+                    f"{rate.detail}; gyro bias prior inflated to {self.imu_noise.gyro_bias_prior:.3g} "
+                    "rad/s (its samples still integrated); restarting from the aids")))
+                if self._state is not None:
+                    self._restart()
+                return
         if self._state is None:
             return
         for o in list(self._out):
@@ -465,15 +482,17 @@ class EkfFilter:
             self._restart()
             return
 
-    def _ils_checks(self, m: _Meas, nis: float, reason: Reason | None) -> Reason | None:
+    def _ils_checks(self, m: _Meas, nis: float, reason: Reason | None,
+                    z: float | None = None) -> Reason | None:
         """The ILS beam checks of ``fusion.factors.ils.IlsBeamMonitor`` (stuck value, windowed
-        consistency) at a beam measurement's first evaluation; their state changes are events."""
+        consistency, signed mean shift of the whitened innovation ``z``) at a beam
+        measurement's first evaluation; their state changes are events."""
         beam = m.sensor.value
         ddm = m.record.loc_ddm if m.sensor is Sensor.LOCALIZER else m.record.gs_ddm
         stuck, change = self._ils_mon.stuck(beam, m.t_ns, float(ddm))
         if change:
             self._out.append(FilterEvent(m.t_ns, "ils_stuck", change))
-        rejected, change = self._ils_mon.consistency(beam, nis)
+        rejected, change = self._ils_mon.consistency(beam, nis, z)
         if change:
             self._out.append(FilterEvent(m.t_ns, "ils_consistency", change))
         return Reason.STUCK if stuck else Reason.INCONSISTENT if rejected else reason
@@ -639,7 +658,8 @@ class EkfFilter:
         if first:
             reason = None if ratio <= 1.0 else Reason.GATE
             if m.sensor in (Sensor.LOCALIZER, Sensor.GLIDESLOPE):
-                reason = self._ils_checks(m, nis, reason)
+                z = float(y[0]) / math.sqrt(float(S[0, 0])) if S[0, 0] > 0 else None
+                reason = self._ils_checks(m, nis, reason, z)
             m.decision = reason is None
             self._status(m.sensor, m.record, y, S, ratio, m.decision, reason, arrival=m.arrival_t_ns)
             if not m.decision:

@@ -365,7 +365,7 @@ class NavigationFilter:
                 measurements = []
             for m in measurements:
                 self._submit(m, out)
-        self._watch_aids(out)
+        self._watch_aids(out, record)
         out.extend(self._events)
         self._events.clear()
         return out
@@ -885,7 +885,8 @@ class NavigationFilter:
                 nis = float("inf")
         ratio = nis / self._gate(m.options.gate_sigma if m.options else 5.0, len(nu))
         if m.sensor in _ILS_BEAMS:  # windowed consistency test (fusion.factors.ils.IlsBeamMonitor)
-            rejected, change = self._ils_mon.consistency(m.sensor.value, nis)
+            z = float(nu[0]) / math.sqrt(float(S[0, 0])) if S[0, 0] > 0 else None
+            rejected, change = self._ils_mon.consistency(m.sensor.value, nis, z)
             if change:
                 self._note("ils_consistency", change, m.t_ns)
             if rejected:
@@ -1221,11 +1222,28 @@ class NavigationFilter:
                                 detail=f"{bad} faulty: bridged"))
         return dataclasses.replace(s, f_BinB_mps2=f_b, omega_BinB_radps=w_b)
 
-    def _watch_aids(self, out: list[Output]) -> None:
+    def _watch_aids(self, out: list[Output], record: Any = None) -> None:
         """The consequence check: every aid status of this push to the monitor; when the
         independent aids are rejected together, the IMU (the shared propagation) is the suspect
         and the filter re-initialises from the aids; after ``consequence_limit`` such trips the
-        IMU is declared faulty and its noise inflated as for a bridge."""
+        IMU is declared faulty and its noise inflated as for a bridge. A vision fix goes to the
+        rate check (``ImuMonitor.vision_fix``): a gyro rate error against the camera raises
+        the gyro's bias prior (its samples still integrated, the bias state absorbs the offset)
+        and the filter re-initialises from the aids."""
+        if isinstance(record, VisionFix) and record.camera in self._mounts:
+            rate = self._imu_mon.vision_fix(
+                record.camera, record.t_ns, record.q_CtoR_wxyz, record.cov_pose,
+                self.options.vision.sigma_scale ** 2, self._mounts[record.camera][0],
+                self._nominal_imu_noise.gyro_bias_prior)
+            if rate is not None:
+                self.imu_noise = bridge_noise(self.imu_noise, self.options.imu_monitor, (),
+                                              bias_priors=("gyro",))
+                self._note("imu_rate_error", f"{rate.detail}; gyro bias prior inflated to "
+                           f"{self.imu_noise.gyro_bias_prior:.3g} rad/s (its samples still "
+                           "integrated); re-initialising from the aids", rate.t_ns)
+                if self.initialised:
+                    self._reinitialise(keep_imu=True)
+                return
         if not self.initialised:
             return
         for o in out:

@@ -653,12 +653,14 @@ def test_ils_beam_bends_are_attributed_to_the_ils_without_misleading_information
     assert mon.excluded == ["ils"], [(e.kind, e.sensor, e.reason) for e in _events(outs)]
     ex = _exclusion(outs, "ils")
     failed = _events(outs, "exclusion_failed")
-    # the detection came first, from the separation alone; until the exclusion the PLs took
-    # the measured separation of the GNSS-excluded sub-solution (or the monitor alerted)
-    assert failed and failed[0].t_ns < ex.t_ns and "separation only" in failed[0].reason
     statuses = [o for o in outs if isinstance(o, IntegrityStatus)]
-    between = [s for s in statuses if failed[0].t_ns <= s.t_ns < ex.t_ns]
-    assert between
+    # since the filter's signed mean-shift test of the beams (issue 8) the bent glide slope is
+    # rejected by the published filter at 1.8 s and the ILS excluded at 1.9 s, before any
+    # separation-only detection (before: GNSS suspected on the separation at 4.0 s, the ILS
+    # excluded at 6.2 s); if a separation-only detection comes first, until the exclusion the
+    # PLs take the measured separation of the GNSS-excluded sub-solution (or the monitor alerts)
+    assert ex.t_ns - min(r.t_ns for r in res.records) < 3 * NS
+    between = [s for s in statuses if failed and failed[0].t_ns <= s.t_ns < ex.t_ns]
     for s in between:
         dx = s.separation_m["gnss"]
         assert s.alert or (s.hpl_m >= math.hypot(dx[0], dx[1]) and s.vpl_m >= abs(dx[2]))

@@ -37,6 +37,14 @@ __all__ = ["localizer_model", "glideslope_model", "localizer_factor", "glideslop
            "IlsBeamMonitor"]
 
 _RHO_FLOOR_M = 1e-3
+#: the signed mean-shift test of :class:`IlsBeamMonitor`: lengths m of the windows of whitened
+#: innovations whose ``|sum z| / sqrt(m)`` is tested (each at most the consistency window)
+MEAN_SHIFT_WINDOWS = (5, 10, 20)
+#: ... declared inconsistent above this (N(0, 1) under white innovations: two-sided 6.8e-6 per
+#: test; the largest on 18 nominal approaches, 20 776 attempts: 3.78 localizer, 1.97 glide slope)
+MEAN_SHIFT_LIMIT = 4.5
+#: ... readmitted only with ``|sum z| / sqrt(window)`` below this too (two-sided 0.05)
+MEAN_SHIFT_READMIT = 1.96
 
 
 def _antenna_inR(
@@ -150,6 +158,15 @@ class IlsBeamMonitor:
       *inconsistent* and rejected (``inconsistent``); it is readmitted once ``window`` attempts
       since then sum below the quantile of ``readmit_tail``. While rejected, the innovations
       are against an estimate that does not use the beam, so the test keeps watching it.
+    * **signed mean shift** (the same method, given the whitened innovation
+      ``z = nu / sqrt(S)``): a bend is a slowly varying error of one sign, which the smoother
+      partly follows, so each innovation stays small (1-2 sigma) but they keep their sign.
+      ``|sum of the last m z| / sqrt(m)`` is N(0, 1) for white innovations (a GLR of a mean
+      shift over the last ``m`` attempts, ``m`` in :data:`MEAN_SHIFT_WINDOWS` up to
+      ``window``); above :data:`MEAN_SHIFT_LIMIT` the beam is *inconsistent* too, and it is
+      readmitted only when the readmission window also has ``|sum z| / sqrt(window)`` below
+      :data:`MEAN_SHIFT_READMIT` (a window that passes through a bend's zero crossing no
+      longer readmits a beam whose innovations were all of one sign).
 
     Each state change is returned as words for the filter's event (``None`` otherwise).
     """
@@ -167,6 +184,7 @@ class IlsBeamMonitor:
         self._last: dict[str, tuple[float, int, int, int]] = {}  # beam -> (ddm, count, first t, last t)
         self._stuck: set[str] = set()
         self._nis: dict[str, deque] = {}
+        self._z: dict[str, deque] = {}  # beam -> the last ``window`` whitened innovations
         self._deque = deque
         self._since: dict[str, int] = {}  # beam -> attempts since it was declared inconsistent
         self.inconsistent: set[str] = set()
@@ -180,6 +198,7 @@ class IlsBeamMonitor:
         """Forget the consistency test's innovations and verdicts (the filter re-initialised:
         they were against a state it dropped); the stuck-value check keeps its memory."""
         self._nis.clear()
+        self._z.clear()
         self._since.clear()
         self.inconsistent.clear()
 
@@ -206,9 +225,10 @@ class IlsBeamMonitor:
             change = f"{beam} no longer stuck: DDM changed to {ddm!r} at t={t_ns} ns"
         return is_stuck, change
 
-    def consistency(self, beam: str, nis: float) -> tuple[bool, str | None]:
+    def consistency(self, beam: str, nis: float, z: float | None = None) -> tuple[bool, str | None]:
         """(the beam is rejected as inconsistent, a state change's words or None) after one
-        attempt with normalised innovation squared ``nis``."""
+        attempt with normalised innovation squared ``nis`` and, when given, whitened innovation
+        ``z = nu / sqrt(S)`` (its sign: the signed mean-shift test)."""
         if self.window <= 0 or not math.isfinite(nis):
             return beam in self.inconsistent, None
         h = self._nis.get(beam)
@@ -216,6 +236,13 @@ class IlsBeamMonitor:
             h = self._nis[beam] = self._deque(maxlen=self.window)
         h.append(float(nis))
         total = sum(h)
+        zs = self._z.get(beam)
+        if zs is None:
+            zs = self._z[beam] = self._deque(maxlen=self.window)
+        if z is not None and math.isfinite(z):
+            zs.append(float(z))
+        elif zs:
+            zs.clear()  # a gap in the signed record: the mean test starts again
         if beam not in self.inconsistent:
             if len(h) == self.window and total > self._limit:
                 self.inconsistent.add(beam)
@@ -223,10 +250,34 @@ class IlsBeamMonitor:
                 return True, (f"{beam} inconsistent: sum of the last {self.window} NIS {total:.1f} "
                               f"above the chi-square({self.window}) limit {self._limit:.1f} "
                               "(innovations not white); rejected until a window is consistent")
+            shift = self._mean_shift(zs)
+            if shift is not None:
+                m, g = shift
+                self.inconsistent.add(beam)
+                self._since[beam] = 0
+                return True, (f"{beam} inconsistent: the last {m} whitened innovations sum to "
+                              f"{g * math.sqrt(m):+.1f}, |sum| / sqrt({m}) = {abs(g):.2f} above "
+                              f"{MEAN_SHIFT_LIMIT:g} (a persistent one-signed error: a bend); "
+                              "rejected until a window is consistent")
             return False, None
         self._since[beam] += 1
-        if self._since[beam] >= self.window and total < self._readmit:
+        calm_sign = len(zs) < self.window or abs(sum(zs)) / math.sqrt(len(zs)) < MEAN_SHIFT_READMIT
+        if self._since[beam] >= self.window and total < self._readmit and calm_sign:
             self.inconsistent.discard(beam)
+            sign = (f", |sum z| / sqrt({self.window}) {abs(sum(zs)) / math.sqrt(len(zs)):.2f} "
+                    f"below {MEAN_SHIFT_READMIT:g}" if len(zs) == self.window else "")
             return False, (f"{beam} consistent again: sum of the last {self.window} NIS "
-                           f"{total:.1f} below {self._readmit:.1f}; readmitted")
+                           f"{total:.1f} below {self._readmit:.1f}{sign}; readmitted")
         return True, None
+
+    def _mean_shift(self, zs) -> tuple[int, float] | None:
+        """(m, sum / sqrt(m)) of the first window length whose mean shift is above the limit."""
+        n = len(zs)
+        for m in MEAN_SHIFT_WINDOWS:
+            if m > self.window or m > n:
+                break
+            tail = sum(zs[k] for k in range(n - m, n))
+            g = tail / math.sqrt(m)
+            if abs(g) > MEAN_SHIFT_LIMIT:
+                return m, g
+        return None

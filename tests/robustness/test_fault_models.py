@@ -28,20 +28,16 @@ def test_filter_keeps_estimating_under_the_fault(name):
 NEES_HIGH = 14.45
 
 
-@pytest.mark.parametrize("name", [
-    pytest.param("ils-beam-bends", marks=pytest.mark.xfail(strict=True, reason=(
-        "open (issue 8, 2026-12-15): with the detector-like frame-to-frame correlated vision "
-        "error (simulator default) and the vision-error state (filter default) the fixes hold "
-        "the pitch and height less tightly and the bent glide slope leaks: NEES 13.2, 0.53 "
-        "inside, max error 0.54 m (no fault: 6.7; it was < 8 with white fixes fused as white). "
-        "The windowed consistency test of the beam does not catch the bends in time "
-        "(docs/fusion.md, vision-error state)"))),
-    "ils-glideslope-frozen"])
+@pytest.mark.parametrize("name", ["ils-beam-bends", "ils-glideslope-frozen"])
 def test_ils_faults_leave_the_covariance_honest(name):
     # was: NEES mean 11.3 (beam bends, 0.73 of the nodes inside the 95 % band) and 15.2
     # (frozen glide slope, 0.60): the correlated / stuck DDM was fused as white noise. Now the
     # windowed consistency test and the stuck-value check of each beam
-    # (fusion.factors.ils.IlsBeamMonitor) reject it
+    # (fusion.factors.ils.IlsBeamMonitor) reject it. With the detector-like correlated vision
+    # error (simulator default) and the vision-error state (filter default) the bends leaked
+    # through the windowed test alone (NEES 13.2, 0.53 inside, max error 0.54 m: strict xfail,
+    # issue 8): the signed mean-shift test of the whitened innovations rejects them 0.7 s
+    # earlier and keeps a one-signed beam out across the bend's zero crossing
     (run,) = corpus.fault_runs([name])
     assert run.to_the_end and run.nees_mean is not None
     assert run.nees_mean < 8.0 and run.nees_inside_95 >= 0.85, run
