@@ -28,6 +28,19 @@ def _scenario(distance_m, **kw):
     return replace(load_scenario("septfonds-wide"), start_distance_m=distance_m, **kw)
 
 
+class _FailingUpdates:
+    """A smoother whose every update raises as GTSAM does on an indeterminate system."""
+
+    def __init__(self, smoother):
+        self._smoother = smoother
+
+    def __getattr__(self, name):
+        return getattr(self._smoother, name)
+
+    def update(self, *args):
+        raise RuntimeError("Indeterminate linear system detected (injected)")
+
+
 def _run(res, options=FusionOptions(), records=None):
     sc = res.scenario
     f = NavigationFilter(options, sc.runway, res.metadata, {c.camera.name: c.camera for c in sc.cameras})
@@ -460,16 +473,7 @@ def test_gtsam_exception_is_reported_and_the_smoother_recovers(noiseless, monkey
     outs = []
     for r in recs[:third]:
         outs += f.push(r)
-    smoother = f.graph.smoother
-
-    class Failing:
-        def __getattr__(self, name):
-            return getattr(smoother, name)
-
-        def update(self, *args):
-            raise RuntimeError("Indeterminate linear system detected (injected)")
-
-    f.graph.smoother = Failing()
+    f.graph.smoother = _FailingUpdates(f.graph.smoother)
     for r in recs[third:]:
         outs += f.push(r)
     outs += f.finish()
@@ -497,16 +501,7 @@ def test_a_failed_update_with_the_first_vision_fix_drops_its_vision_error_chain(
         outs += f.push(recs[k])
         k += 1
     assert not _w_keys(f)  # the first fix is queued, nothing of W in the smoother yet
-    smoother = f.graph.smoother
-
-    class Failing:
-        def __getattr__(self, name):
-            return getattr(smoother, name)
-
-        def update(self, *args):
-            raise RuntimeError("Indeterminate linear system detected (injected)")
-
-    f.graph.smoother = Failing()
+    f.graph.smoother = _FailingUpdates(f.graph.smoother)
     while not any(isinstance(o, FilterEvent) and o.kind == "smoother_reset" for o in outs):
         outs += f.push(recs[k])
         k += 1
