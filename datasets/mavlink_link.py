@@ -411,10 +411,15 @@ class MavlinkLink:
         """One turn of the receiver on a datagram transport (UDP): one datagram, whole.
         False if handling failed (the reason is kept for the consumer)."""
         try:
-            data = conn.recv()
+            # pymavlink's UDP server adds the sender to ``conn.clients`` in ``recv`` while
+            # ``write`` iterates over that set: the two must not overlap (``send`` from the
+            # main thread raised "Set changed size during iteration" in a live session)
+            with self._send_lock:
+                data = conn.recv()
             if not data:
                 conn.select(self.options.poll_s)
-                data = conn.recv()
+                with self._send_lock:
+                    data = conn.recv()
         except Exception as exc:  # the connection failed: reopen it until it works
             self._reconnect(exc)
             return True

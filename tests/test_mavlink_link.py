@@ -179,3 +179,38 @@ def test_stream_transports_keep_frames_that_span_reads():
                 time.sleep(0.0005)
             got = _collect(link, 33)  # 30 IMU samples, 3 GPS fixes
     assert sum(isinstance(r, ImuSample) for r in got) == 30
+
+
+def test_send_never_overlaps_the_receivers_recv_on_udp():
+    """pymavlink's UDP server adds each sender to ``conn.clients`` in ``recv`` while ``write``
+    iterates over that set; a ``send`` from the main thread during the receiver thread's
+    ``recv`` raised "Set changed size during iteration" (a live session died on it). The link
+    holds one lock around both: a ``recv`` made slow here never sees a ``write`` inside it."""
+    port = _free_port()
+    with MavlinkLink(LinkOptions(f"udpin:127.0.0.1:{port}")) as link:
+        conn = link._conn
+        inside, overlaps, recvs = threading.Event(), [], []
+        orig_recv, orig_write = conn.recv, conn.write
+
+        def slow_recv(n=None):
+            inside.set()
+            try:
+                time.sleep(0.02)
+                recvs.append(1)
+                return orig_recv(n)
+            finally:
+                inside.clear()
+
+        def checked_write(buf):
+            overlaps.append(inside.is_set())
+            return orig_write(buf)
+
+        conn.recv, conn.write = slow_recv, checked_write
+        _, m = _mav()
+        beat = m.heartbeat_encode(1, 3, 0, 0, 4, 3).pack(m)
+        deadline = time.monotonic() + 0.6
+        while time.monotonic() < deadline:
+            link.send(beat)
+            time.sleep(0.001)
+    assert len(recvs) >= 10 and len(overlaps) >= 50
+    assert not any(overlaps)
