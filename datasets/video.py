@@ -79,6 +79,20 @@ _CODEC_LINE = re.compile(r"^(libpng (error|warning)|Corrupt JPEG data|Premature 
                          r"Invalid SOS|Bogus |Unsupported marker|Warning:|\[ *(WARN|ERROR))",
                          re.IGNORECASE)
 _FD2_LOCK = threading.Lock()
+_FD2_SINK: list[int] = []  # one temporary file per process, reused by every decode
+
+
+def _fd2_sink() -> int:
+    """The descriptor of the process's temporary file that takes the codec's output (made on
+    first use, emptied before each decode; held under ``_FD2_LOCK``)."""
+    if not _FD2_SINK:
+        fd, path = tempfile.mkstemp(prefix="runwaynav-codec-")
+        os.unlink(path)  # anonymous: gone with the process
+        _FD2_SINK.append(fd)
+    fd = _FD2_SINK[0]
+    os.lseek(fd, 0, os.SEEK_SET)
+    os.ftruncate(fd, 0)
+    return fd
 
 
 def decode_image(data: bytes | np.ndarray, flags: int | None = None) -> DecodedImage:
@@ -89,7 +103,7 @@ def decode_image(data: bytes | np.ndarray, flags: int | None = None) -> DecodedI
     (``Corrupt JPEG data: 1518 extraneous bytes before marker 0xd9``, ``libpng error: IDAT: CRC
     error``): a JPEG with a flipped bit still decodes, with part of the picture wrong, and the
     only sign of it is that line. The descriptor is redirected to a temporary file for the
-    decode (one decode at a time in the process); the codec's lines become
+    decode (one file per process, reused; one decode at a time in the process); the codec's lines become
     :attr:`DecodedImage.warnings`, anything else written to it meanwhile (another thread's
     log) is passed on to the real standard error.
     """
@@ -107,14 +121,14 @@ def decode_image(data: bytes | np.ndarray, flags: int | None = None) -> DecodedI
         except (OSError, ValueError):  # no standard error to take over: decode as it is
             return DecodedImage(cv2.imdecode(buf, mode), ())
         try:
-            with tempfile.TemporaryFile() as tmp:
-                os.dup2(tmp.fileno(), 2)
-                try:
-                    image = cv2.imdecode(buf, mode)
-                finally:
-                    os.dup2(saved, 2)
-                tmp.seek(0)
-                text = tmp.read().decode("utf-8", "replace")
+            sink = _fd2_sink()
+            os.dup2(sink, 2)
+            try:
+                image = cv2.imdecode(buf, mode)
+            finally:
+                os.dup2(saved, 2)
+            size = os.lseek(sink, 0, os.SEEK_CUR)
+            text = os.pread(sink, size, 0).decode("utf-8", "replace") if size else ""
         finally:
             os.close(saved)
     lines = [ln.strip() for ln in text.splitlines() if ln.strip()]

@@ -69,8 +69,7 @@ def run(args: argparse.Namespace) -> int:
           f"{summary['frames']} frames")
     print(format_table(summary))
     for a in summary.get("approaches", ()):
-        alt = " ".join("-" if b["altitude_m"]["bias"] is None else
-                       f"{b['altitude_m']['bias']:+.3f}/{b['altitude_m']['std'] or 0:.3f}"
+        alt = " ".join(f"{_v(b['altitude_m']['bias'], '+.3f')}/{_v(b['altitude_m']['std'], '.3f')}"
                        for b in a["bins"])
         print(f"  seed {a['seed']}: continuous from {_m(a['continuous_from_m'])}, first "
               f"{_m(a['first_detection_m'])}, {a['false_detections']} false; altitude bias/std "
@@ -80,3 +79,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _m(v) -> str:
     return "-" if v is None else f"{v:.1f} m"
+
+
+def _v(v, fmt: str) -> str:
+    return "-" if v is None else format(v, fmt)
