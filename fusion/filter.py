@@ -76,7 +76,10 @@ from datasets.records import (
     BaroSample, CameraExposure, GnssFix, GnssFixType, IlsDeviation, ImuSample, Record, VisionFix,
 )
 from datasets.sensors.imu import IMU_GRADES
-from fusion.factors.baro import baro_altitude_above_origin_m, baro_factor, baro_model
+from fusion.factors.baro import (
+    BARO_CONSISTENCY_TAIL, BARO_CONSISTENCY_WINDOW, BARO_READMIT_TAIL, BARO_TEST_HOLD_S,
+    baro_altitude_above_origin_m, baro_factor, baro_model,
+)
 from fusion.factors.gnss import (
     gnss_position_factor, gnss_position_model, gnss_velocity_factor, gnss_velocity_model,
 )
@@ -302,6 +305,13 @@ class NavigationFilter:
         self._ils_mon = IlsBeamMonitor(options.ils_stuck_samples, options.ils_stuck_min_s,
                                        options.ils_consistency_window, options.ils_consistency_tail,
                                        options.ils_readmit_tail)
+        # the barometer's windowed consistency and signed mean-shift test (no stuck check)
+        self._baro_mon = IlsBeamMonitor(0, 0.0, BARO_CONSISTENCY_WINDOW, BARO_CONSISTENCY_TAIL,
+                                        BARO_READMIT_TAIL, shift_cause="a drift",
+                                        correlated_sigma=options.baro_correlated_sigma_m,
+                                        correlation_s=options.baro_correlation_time_s)
+        self._gnss_gated_ns: int | None = None  # the newest GNSS attempt beyond its gate
+        self._vision_fused_ns: int | None = None  # the newest vision fix fused
         self._reset_state()
 
     # ------------------------------------------------------------------------------------------
@@ -892,10 +902,32 @@ class NavigationFilter:
             if rejected:
                 out.append(self._status(m, Reason.INCONSISTENT, nu, S, ratio, detail=f"NIS {nis:.3g}"))
                 return
+        elif m.sensor is Sensor.BARO:  # the same test keyed "baro" (fusion.factors.baro)
+            hold_ns = BARO_TEST_HOLD_S * 1e9
+            vision_ns = self._vision_fused_ns
+            held = (self._gnss_gated_ns is not None and m.t_ns - self._gnss_gated_ns < hold_ns
+                    and (vision_ns is None or m.t_ns - vision_ns >= hold_ns))
+            rejected = "baro" in self._baro_mon.inconsistent
+            # held: the estimate is the suspect; beyond the gate while admitted: a gross error,
+            # the gate's and the integrity monitor's (its exclusion), not this test's
+            if not held and (rejected or (math.isfinite(ratio) and ratio <= 1.0)):
+                z = float(nu[0]) / math.sqrt(float(S[0, 0])) if S[0, 0] > 0 else None
+                rejected, change = self._baro_mon.consistency(
+                    "baro", nis, z, t_ns=m.t_ns, variance=float(S[0, 0]))
+                if change:
+                    self._note("baro_consistency", change, m.t_ns)
+            if rejected:
+                out.append(self._status(m, Reason.INCONSISTENT, nu, S, ratio,
+                                        detail=f"NIS {nis:.3g}"))
+                return
         if not math.isfinite(ratio) or ratio > 1.0:
+            if m.sensor in (Sensor.GNSS, Sensor.GNSS_VELOCITY):  # holds the baro test
+                self._gnss_gated_ns = max(m.t_ns, self._gnss_gated_ns or m.t_ns)
             out.append(self._status(m, Reason.GATE, nu, S, ratio, detail=f"NIS {nis:.3g}"))
             return
         g.add_factor(model.factor, m, self.timeline)  # the timeline: a first fix begins W's chain
+        if m.sensor is Sensor.VISION:  # vision fusing well: the baro test is not held
+            self._vision_fused_ns = max(m.t_ns, self._vision_fused_ns or m.t_ns)
         out.append(self._status(m, None, nu, S, ratio))
 
     def _anchor(self, t_ns: int) -> Node | None:
@@ -1321,6 +1353,8 @@ class NavigationFilter:
         self._reset_state()
         self._aid_mon.reset()
         self._ils_mon.reset()  # its innovations were against the state being dropped
+        self._baro_mon.reset()
+        self._gnss_gated_ns = self._vision_fused_ns = None
         if keep_imu:
             self.timeline.imu = imu
 

@@ -311,6 +311,13 @@ class FusionOptions:
         baro_sigma_m: barometric altitude white noise, m (2.5 Pa ~ 0.21 m at sea level).
         baro_bias_prior_m: 1-sigma prior of the baro bias (QNH error), m.
         baro_bias_rw_m: baro bias random walk, m/sqrt(s).
+        baro_correlated_sigma_m, baro_correlation_time_s: a first-order Gauss-Markov part of the
+            barometric error (1-sigma, m; time constant, s) that is not a filter state: the
+            baro consistency test's null distribution of correlated whitened innovations
+            (``fusion.factors.ils.IlsBeamMonitor``, ``fusion.factors.baro``). 0 (default): white,
+            as the simulator's barometer; an autopilot's log or link (``imu_grade`` consumer)
+            gets the values calibrated on dronekit log171 unless configured
+            (``runwaynav.commands.replay.AUTOPILOT_BARO_ERROR``, ``docs/fusion.md``).
         loc_sigma_ddm, gs_sigma_ddm: ILS deviation noise (white + slow error), DDM.
         imu: :class:`ImuNoise`.
         init_tilt_sigma_deg: roll/pitch prior from accelerometer levelling (GNSS start), deg.
@@ -402,6 +409,8 @@ class FusionOptions:
     baro_sigma_m: float = 0.25
     baro_bias_prior_m: float = 30.0
     baro_bias_rw_m: float = 0.03
+    baro_correlated_sigma_m: float = 0.0
+    baro_correlation_time_s: float = 0.0
     loc_sigma_ddm: float = 0.0013
     gs_sigma_ddm: float = 0.0018
     imu: ImuNoise = field(default_factory=ImuNoise)
@@ -455,6 +464,12 @@ class FusionOptions:
                      "linearize_once_position_sigma_m", "covariance_period_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0")
+        if not (0 <= self.baro_correlated_sigma_m <= 100
+                and 0 <= self.baro_correlation_time_s <= 1e4):
+            raise ValueError("baro_correlated_sigma_m must be within [0, 100] m and "
+                             "baro_correlation_time_s within [0, 1e4] s")
+        if self.baro_correlated_sigma_m > 0 and not self.baro_correlation_time_s > 0:
+            raise ValueError("baro_correlated_sigma_m > 0 needs baro_correlation_time_s > 0")
         if not (0 <= self.ils_stuck_samples <= 100_000 and 0 <= self.ils_consistency_window <= 100_000):
             raise ValueError("ils_stuck_samples and ils_consistency_window must be within [0, 1e5]")
         if not self.ils_stuck_min_s >= 0:
@@ -611,6 +626,8 @@ class _Fusion(config.Schema):
     baro_sigma_m: float = pydantic.Field(0.25, gt=0, le=100, allow_inf_nan=False)
     baro_bias_prior_m: float = pydantic.Field(30.0, gt=0, le=1e4, allow_inf_nan=False)
     baro_bias_rw_m: float = pydantic.Field(0.03, gt=0, le=100, allow_inf_nan=False)
+    baro_correlated_sigma_m: float = pydantic.Field(0.0, ge=0, le=100, allow_inf_nan=False)
+    baro_correlation_time_s: float = pydantic.Field(0.0, ge=0, le=1e4, allow_inf_nan=False)
     loc_sigma_ddm: float = pydantic.Field(0.0013, gt=0, le=1, allow_inf_nan=False)
     gs_sigma_ddm: float = pydantic.Field(0.0018, gt=0, le=1, allow_inf_nan=False)
     imu: _Imu = _Imu()
@@ -666,7 +683,8 @@ def load_fusion_options(path: str | Path) -> FusionOptions:
             extrinsic_rotation_sigma_deg=s.extrinsic_rotation_sigma_deg,
             extrinsic_translation_sigma_m=s.extrinsic_translation_sigma_m,
             baro_sigma_m=s.baro_sigma_m, baro_bias_prior_m=s.baro_bias_prior_m,
-            baro_bias_rw_m=s.baro_bias_rw_m, loc_sigma_ddm=s.loc_sigma_ddm,
+            baro_bias_rw_m=s.baro_bias_rw_m, baro_correlated_sigma_m=s.baro_correlated_sigma_m,
+            baro_correlation_time_s=s.baro_correlation_time_s, loc_sigma_ddm=s.loc_sigma_ddm,
             gs_sigma_ddm=s.gs_sigma_ddm, imu=ImuNoise(**s.imu.model_dump()),
             init_tilt_sigma_deg=s.init_tilt_sigma_deg, init_yaw_sigma_deg=s.init_yaw_sigma_deg,
             init_velocity_sigma_mps=s.init_velocity_sigma_mps,

@@ -78,6 +78,10 @@ def test_log171_fuses_and_agrees_with_the_autopilot_within_the_stated_bound(log1
     # was: GNSS fused 209 / innovation_gate 828, baro no_geometry 2383
     assert ours["gnss"]["fused"] >= 1030 and not ours["gnss"]["rejected"].get("innovation_gate")
     assert ours["baro"]["fused"] >= 2000 and "no_geometry" not in ours["baro"]["rejected"]
+    # the baro consistency test with the log profile's correlated-error model: never rejected
+    # (the white test of the first try rejected 574 samples, 84.0-141.9 s, from the takeoff)
+    assert "inconsistent" not in ours["baro"]["rejected"]
+    assert not [e for e in s["events"] if e["kind"] == "baro_consistency"]
     assert s["reference"] == "EKF1"
     # the comparison window ends at the tumble of 239.2 s (gyro at 2000 deg/s)
     assert s["first_imu_saturation_s"] == pytest.approx(239.16, abs=0.05)
@@ -137,6 +141,44 @@ def test_report_has_its_sections_and_the_json_numbers(log171_analysis):
     ours = s["measurements"]["ours (graph)"]["gnss"]
     assert f"<td>{ours['fused']}</td>" in page
     assert "too slow" not in page and "EKF_POS_DELAY" in page
+
+
+@needs_logs
+def test_log171_takeoff_baro_is_consistent_only_under_the_correlated_error_model(cut171):
+    """The takeoff of log171 (spin-up 83.1 s: the baro reads 2.6 m low, then 2.9 m high at
+    lift-off; ground effect): under the white null the baro consistency test rejects it there;
+    under the autopilot barometer's Gauss-Markov model (replay.AUTOPILOT_BARO_ERROR, calibrated
+    on this log: docs/fusion.md; given to a consumer-grade log's options, with or without
+    --config, unless configured) it is fused throughout, as without the test."""
+    import dataclasses
+
+    from fusion.options import FusionOptions
+    from runwaynav.commands import replay
+    from runwaynav.rig import rig_for_log
+
+    log = replay.load_log(cut171)
+    options, notes = replay.options_for_log(FusionOptions(), log.metadata, profile=True)
+    assert (options.baro_correlated_sigma_m, options.baro_correlation_time_s) == (0.62, 0.57)
+    assert any("an autopilot's barometer" in n for n in notes)
+    # --config (no profile): the same; configured values are kept
+    assert replay.options_for_log(FusionOptions(), log.metadata)[0].baro_correlated_sigma_m == 0.62
+    mine = FusionOptions(baro_correlated_sigma_m=0.3, baro_correlation_time_s=2.0)
+    kept = replay.options_for_log(mine, log.metadata)[0]
+    assert (kept.baro_correlated_sigma_m, kept.baro_correlation_time_s) == (0.3, 2.0)
+    rig = rig_for_log(log.metadata, log.records)
+    inputs = replay.filter_inputs(log.records)
+
+    def baro_counts(o):
+        filt = replay.make_filter("graph", o, rig.runway, log.metadata, rig.cameras)
+        replay.run_filter(filt, inputs, "cut171")
+        return filt.counts["baro"]
+
+    white = baro_counts(dataclasses.replace(options, baro_correlated_sigma_m=0.0,
+                                            baro_correlation_time_s=0.0))
+    assert white["rejected"].get("inconsistent", 0) > 100  # from 84.0 s to the end of the cut
+    ours = baro_counts(options)
+    assert "inconsistent" not in ours["rejected"]
+    assert ours["fused"] == white["fused"] + white["rejected"]["inconsistent"]
 
 
 # --- faults --------------------------------------------------------------------------------

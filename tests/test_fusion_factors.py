@@ -511,3 +511,236 @@ def test_vision_pose_prior_factor_equals_the_custom_factor(robust, sample):
     fast = vision_pose_prior_factor(X, R_BtoC, p_CinB, R_NtoR, R_meas, p_meas, cov, robust=robust)
     assert isinstance(fast, gtsam.PriorFactorPose3)
     _same_system(ref, fast, vals)
+
+
+def test_the_baro_consistency_hook_rejects_a_drift_with_the_whitened_innovations():
+    """fusion.filter's barometer hook (``IlsBeamMonitor`` keyed "baro", the constants of
+    fusion.factors.baro): a nominal run is never rejected; a 0.5 m/s drift from 4 s is rejected
+    (``inconsistent``, event ``baro_consistency``) for the rest of the run, at the first attempt
+    where the whitened innovations ``nu / sqrt(S)`` of the statuses fail the mean-shift test."""
+    import re
+
+    from scipy import stats
+
+    from faults import apply_faults, context_for_simulation
+    from faults.scenario import faults_from_tables
+    from fusion.factors.baro import (
+        BARO_CONSISTENCY_TAIL, BARO_CONSISTENCY_WINDOW, BARO_READMIT_TAIL,
+    )
+    from fusion.factors.ils import MEAN_SHIFT_LIMIT, MEAN_SHIFT_WINDOWS
+    from fusion.filter import NavigationFilter
+    from fusion.options import FusionOptions
+    from fusion.outputs import AidStatus, FilterEvent
+
+    assert (BARO_CONSISTENCY_WINDOW, BARO_CONSISTENCY_TAIL, BARO_READMIT_TAIL) == (20, 1e-3, 0.05)
+    res = simulate(dataclasses.replace(SCENARIO, start_distance_m=400.0))
+    t0_ns = min(r.t_ns for r in res.records)
+
+    def run(records):
+        f = NavigationFilter(FusionOptions(), res.scenario.runway, dict(res.metadata),
+                             {c.camera.name: c.camera for c in res.scenario.cameras})
+        out = []
+        for r in records:
+            out.extend(f.push(r))
+        out.extend(f.finish())
+        baro = [o for o in out if isinstance(o, AidStatus) and o.sensor == "baro"]
+        events = [o for o in out if isinstance(o, FilterEvent) and o.kind == "baro_consistency"]
+        return f, baro, events
+
+    f, baro, events = run(res.records)
+    assert not events and "inconsistent" not in f.counts["baro"]["rejected"]
+    assert f.counts["baro"]["fused"] > 300 and "baro" not in f._baro_mon.inconsistent
+
+    drift = faults_from_tables("test", [{"type": "baro.drift", "rate_mps": 0.5, "start_s": 4.0}])
+    f, baro, events = run(apply_faults(res.records, drift, context_for_simulation(res)))
+    assert len(events) == 1 and "a drift" in events[0].message, events
+    # the attempts the hook tested: every status with an innovation (not before initialisation)
+    # but those beyond the gate while admitted (a gross error is the gate's)
+    seen = [o for o in baro if o.innovation.size and o.reason != "innovation_gate"]
+    k = next(i for i, o in enumerate(seen) if o.reason == "inconsistent")
+    assert events[0].t_ns == seen[k].t_ns and 4.0 < (seen[k].t_ns - t0_ns) / 1e9 < 6.0
+    assert all(not o.fused and o.reason == "inconsistent" for o in seen[k:])  # never readmitted
+    assert f.counts["baro"]["rejected"]["inconsistent"] == len(seen) - k
+    assert f.counts["baro"]["fused"] == sum(o.fused for o in seen[:k])
+    z = np.array([o.innovation[0] / math.sqrt(o.innovation_cov[0, 0]) for o in seen[:k + 1]])
+    nis = z ** 2
+    limit = stats.chi2.isf(BARO_CONSISTENCY_TAIL, BARO_CONSISTENCY_WINDOW)
+
+    def verdict(j):  # the monitor's test after attempt j, from the statuses alone
+        n = BARO_CONSISTENCY_WINDOW
+        if j + 1 >= n and nis[j + 1 - n:j + 1].sum() > limit:
+            return ("nis", n)
+        for m in MEAN_SHIFT_WINDOWS:
+            if m <= j + 1 and abs(z[j + 1 - m:j + 1].sum()) / math.sqrt(m) > MEAN_SHIFT_LIMIT:
+                return ("shift", m)
+        return None
+
+    assert all(verdict(j) is None for j in range(k)) and verdict(k) is not None
+    kind, m = verdict(k)
+    assert kind == "shift"  # the one-signed drift fails the mean-shift test first
+    found = re.search(r"the last (\d+) whitened innovations sum to ([-+][0-9.]+)",
+                      events[0].message)
+    assert found and int(found[1]) == m
+    assert float(found[2]) == pytest.approx(z[k + 1 - m:].sum(), abs=0.051) and float(found[2]) > 0
+    # a re-initialisation forgets the verdict (its innovations were against the dropped state)
+    assert f._baro_mon.inconsistent == {"baro"}
+    f._reinitialise(keep_imu=True)
+    assert not f._baro_mon.inconsistent and not f.initialised
+
+
+def test_the_baro_test_is_held_while_gnss_is_gated_without_vision():
+    """fusion.filter's barometer hook: within BARO_TEST_HOLD_S of a GNSS attempt beyond its gate
+    the estimate is the suspect and the baro is not tested, unless vision is fused in as long.
+    A 0.5 m/s drift with a 10 m GNSS step (gated to the end) at the same onset: caught with
+    the vision fixes, fused (the hold) without them; without vision the drift alone is caught."""
+    from datasets.records import CameraExposure
+    from faults import apply_faults, context_for_simulation
+    from faults.scenario import faults_from_tables
+    from fusion.filter import NavigationFilter
+    from fusion.options import FusionOptions
+    from fusion.outputs import FilterEvent
+
+    res = simulate(dataclasses.replace(SCENARIO, start_distance_m=400.0))
+    ctx = context_for_simulation(res)
+    drift = {"type": "baro.drift", "rate_mps": 0.5, "start_s": 4.0}
+    step = {"type": "gnss.step", "offset_inN_m": [0.0, 10.0, 0.0], "start_s": 4.0}
+
+    def run(tables, vision):
+        records = apply_faults(res.records, faults_from_tables("test", tables), ctx)
+        if not vision:
+            records = [r for r in records if not isinstance(r, (VisionFix, CameraExposure))]
+        f = NavigationFilter(FusionOptions(), res.scenario.runway, dict(res.metadata),
+                             {c.camera.name: c.camera for c in res.scenario.cameras})
+        out = []
+        for r in records:
+            out.extend(f.push(r))
+        out.extend(f.finish())
+        n_events = sum(isinstance(o, FilterEvent) and o.kind == "baro_consistency" for o in out)
+        return f.counts, n_events
+
+    counts, n = run([drift, step], vision=True)
+    assert counts["gnss"]["rejected"].get("innovation_gate", 0) > 40
+    assert counts["vision"]["fused"] > 0
+    assert n == 1 and counts["baro"]["rejected"]["inconsistent"] > 200
+    counts, n = run([drift, step], vision=False)
+    assert counts["gnss"]["rejected"].get("innovation_gate", 0) > 40
+    assert counts.get("vision", {}).get("fused", 0) == 0
+    assert n == 0 and "inconsistent" not in counts["baro"]["rejected"]
+    counts, n = run([drift], vision=False)
+    assert "innovation_gate" not in counts["gnss"]["rejected"]
+    assert n == 1 and counts["baro"]["rejected"]["inconsistent"] > 200
+
+
+def _ar1_sum_variance(m, rho):
+    """var(sum of m) of a unit-variance AR(1) with coefficient rho (the exact form)."""
+    return m * (1 + rho) / (1 - rho) - 2 * rho * (1 - rho ** m) / (1 - rho) ** 2
+
+
+def test_the_correlated_error_monitor_uses_the_gauss_markov_null():
+    """IlsBeamMonitor(correlated_sigma, correlation_s): the whitened innovations' covariance
+    C = I + sigma_c^2 exp(-|dt| / tau) / sqrt(S_i S_j); at a uniform rate and a constant S
+    the sum of the last m has variance m + (sigma_c^2 / S) (m (1 + rho) / (1 - rho) - 2 rho
+    (1 - rho^m) / (1 - rho)^2), rho = exp(-dt / tau). What the white test rejects (twenty z of
+    +1.1: 4.92) is no shift there; a larger shift is found at the attempt the exact form says."""
+    from fusion.factors.ils import MEAN_SHIFT_LIMIT, MEAN_SHIFT_WINDOWS, IlsBeamMonitor
+
+    sigma_c, tau, dt, S = 0.5, 0.5, 0.1, 1.0  # sigma_c^2 / S = 0.25
+    rho = math.exp(-dt / tau)
+
+    def feed(mon, zs, k0=0):
+        return [mon.consistency("baro", z * z, z, t_ns=int(round((k0 + k) * dt * 1e9)), variance=S)
+                for k, z in enumerate(zs)]
+
+    white = IlsBeamMonitor(0, 0.0, 20, 1e-3, 0.05)
+    assert [r for r, _ in [white.consistency("baro", 1.21, 1.1) for _ in range(20)]][-1]
+    mon = IlsBeamMonitor(0, 0.0, 20, 1e-3, 0.05, correlated_sigma=sigma_c, correlation_s=tau)
+    assert not any(r for r, _ in feed(mon, [1.1] * 200))
+    # z = +2.5: found at attempt m, the first m (of 5, 10, 20) with 2.5 m / sd_m > 4.5 (m = 10:
+    # 5.07, m = 5: 4.02; the window not yet full, so the NIS sum is not tested); white: 5.59 at 5
+    sd = {m: math.sqrt(m + (sigma_c ** 2 / S) * _ar1_sum_variance(m, rho))
+          for m in MEAN_SHIFT_WINDOWS}
+    m = min(m for m in MEAN_SHIFT_WINDOWS if 2.5 * m / sd[m] > MEAN_SHIFT_LIMIT)
+    assert m == 10
+    mon = IlsBeamMonitor(0, 0.0, 20, 1e-3, 0.05, correlated_sigma=sigma_c, correlation_s=tau)
+    out = feed(mon, [2.5] * 20)
+    k = next(i for i, (r, _) in enumerate(out) if r)
+    assert k + 1 == m, (k, sd)
+    words = f"the last {m} whitened innovations sum to +{2.5 * m:.1f}, |sum| / sd {sd[m]:.2f}"
+    assert words in out[k][1]
+    # then zeros: readmitted at the first j (>= 9: a window since the rejection) whose window
+    # of 20 holds few enough 2.5s, n = 19 - j: NIS 6.25 n below the 0.05 quantile and
+    # |sum z| = 2.5 n below 1.96 sd_20 (the correlated sd: 7.61; sqrt(20) would hold it to j = 16)
+    q05 = IlsBeamMonitor._quadratic_form_quantile(
+        mon._correlation([(k * dt, 1.0) for k in range(20)]), 0.05)
+    sd20 = math.sqrt(20 + (sigma_c ** 2 / S) * _ar1_sum_variance(20, rho))
+    j = next(j for j in range(9, 25) if 6.25 * (19 - j) < q05 and 2.5 * (19 - j) < 1.96 * sd20)
+    assert j == 14
+    rej = [r for r, _ in feed(mon, [0.0] * 25, k0=20)]
+    assert all(rej[:j]) and not any(rej[j:])
+
+
+def test_the_correlated_error_quantile_of_the_nis_sum():
+    """The NIS-sum limit of a correlated-error monitor: Pearson's three-moment quantile of
+    z^T z, z ~ N(0, C): the chi-square quantile itself for C = I, within 3 % of a Monte Carlo
+    quantile at 1e-3 and 0.05 for log171's calibration at 10 Hz (S = 1.26^2 and 0.5^2)."""
+    from scipy import stats
+
+    from fusion.factors.ils import IlsBeamMonitor
+    from runwaynav.commands.replay import AUTOPILOT_BARO_ERROR
+
+    q = IlsBeamMonitor._quadratic_form_quantile
+    assert q(np.eye(20), 1e-3) == pytest.approx(stats.chi2.isf(1e-3, 20), rel=1e-12)
+    sigma_c = AUTOPILOT_BARO_ERROR["baro_correlated_sigma_m"]
+    tau = AUTOPILOT_BARO_ERROR["baro_correlation_time_s"]
+    mon = IlsBeamMonitor(0, 0.0, 20, 1e-3, 0.05, correlated_sigma=sigma_c, correlation_s=tau)
+    rng = np.random.default_rng(7)
+    for sqrt_S in (1.26, 0.5):
+        td = [(0.1 * k, 1.0 / sqrt_S) for k in range(20)]
+        C = mon._correlation(td)
+        t = np.arange(20) * 0.1
+        expected = np.eye(20) + (sigma_c / sqrt_S) ** 2 * np.exp(-np.abs(t[:, None] - t) / tau)
+        assert np.allclose(C, expected, rtol=1e-12, atol=0)
+        x = (rng.standard_normal((400_000, 20)) ** 2) @ np.linalg.eigvalsh(C)
+        for tail in (1e-3, 0.05):
+            assert q(C, tail) == pytest.approx(np.quantile(x, 1 - tail), rel=0.03)
+    # the white chi-square(20) limit (45.3) is 26 % low for S = 1.26^2 (61.0), 76 % for 0.5^2
+    C = mon._correlation([(0.1 * k, 1 / 1.26) for k in range(20)])
+    assert q(C, 1e-3) == pytest.approx(61.0, abs=0.05)
+    assert stats.chi2.isf(1e-3, 20) < 0.75 * q(C, 1e-3)
+
+
+def test_the_correlated_error_monitor_refuses_bad_settings_and_missing_inputs():
+    from fusion.factors.ils import IlsBeamMonitor
+    from fusion.options import FusionOptions, load_fusion_options
+
+    for kw in ({"correlated_sigma": -0.1, "correlation_s": 1.0},
+               {"correlated_sigma": 0.5, "correlation_s": 0.0},
+               {"correlated_sigma": float("nan"), "correlation_s": 1.0},
+               {"correlated_sigma": 0.5, "correlation_s": float("inf")}):
+        with pytest.raises(ValueError):
+            IlsBeamMonitor(0, 0.0, 20, 1e-3, 0.05, **kw)
+    mon = IlsBeamMonitor(0, 0.0, 20, 1e-3, 0.05, correlated_sigma=0.5, correlation_s=0.5)
+    with pytest.raises(ValueError, match="needs t_ns and a positive variance"):
+        mon.consistency("baro", 1.0, 1.0)
+    assert mon.consistency("baro", float("inf"), None) == (False, None)  # no innovation: nothing
+    with pytest.raises(ValueError, match="baro_correlation_time_s > 0"):
+        FusionOptions(baro_correlated_sigma_m=0.5)
+    with pytest.raises(ValueError, match="baro_correlated_sigma_m must be within"):
+        FusionOptions(baro_correlated_sigma_m=-1.0, baro_correlation_time_s=1.0)
+    assert FusionOptions().baro_correlated_sigma_m == 0.0  # the simulator's white barometer
+
+
+def test_the_baro_correlated_error_options_from_toml(tmp_path):
+    from datasets.errors import ConfigError
+    from fusion.options import load_fusion_options
+
+    good = tmp_path / "good.toml"
+    good.write_text("baro_correlated_sigma_m = 0.62\nbaro_correlation_time_s = 0.57\n")
+    o = load_fusion_options(good)
+    assert (o.baro_correlated_sigma_m, o.baro_correlation_time_s) == (0.62, 0.57)
+    for text in ("baro_correlated_sigma_m = 0.5\n", "baro_correlated_sigma_m = -0.5\n",
+                 "baro_correlation_time_s = nan\n"):
+        bad = tmp_path / "bad.toml"
+        bad.write_text(text)
+        with pytest.raises(ConfigError, match="baro_correl"):
+            load_fusion_options(bad)

@@ -25,9 +25,36 @@ import numpy as np
 from datasets import atmosphere
 from fusion.factors._common import as_noise, pose_parts
 
-__all__ = ["baro_altitude_above_origin_m", "baro_model", "baro_factor"]
+__all__ = ["baro_altitude_above_origin_m", "baro_model", "baro_factor",
+           "BARO_CONSISTENCY_WINDOW", "BARO_CONSISTENCY_TAIL", "BARO_READMIT_TAIL",
+           "BARO_TEST_HOLD_S"]
 
 _E_D = np.array([0.0, 0.0, 1.0])
+
+#: the barometer's consistency test (``fusion.factors.ils.IlsBeamMonitor`` keyed ``"baro"``,
+#: without its stuck-value check): a drift faster than the bias random walk
+#: (``baro_bias_rw_m``) is partly followed by the bias and the height, each innovation stays
+#: inside the gate but they keep one sign (0.5 m/s: whitened innovations +2..+4 for seconds).
+#: The windowed NIS sum and the signed mean shift over the last ``window`` attempts (20 at
+#: 25 Hz: 0.8 s) reject the baro (``inconsistent``) as they reject an ILS beam. Only attempts
+#: inside the gate are tested while the baro is admitted: a gross error (a step) stays the
+#: gate's and the integrity monitor's to attribute and exclude (``fusion.integrity``). The null
+#: is white (the simulator's barometer) unless ``baro_correlated_sigma_m`` /
+#: ``baro_correlation_time_s`` give the sensor's Gauss-Markov error (an autopilot's barometer:
+#: ``runwaynav.commands.replay.AUTOPILOT_BARO_ERROR``; docs/fusion.md "Barometer consistency")
+BARO_CONSISTENCY_WINDOW = 20
+#: ... declared inconsistent above the chi-square(window) quantile of this tail
+BARO_CONSISTENCY_TAIL = 1e-3
+#: ... readmitted once a whole window since then sums below the quantile of this tail
+BARO_READMIT_TAIL = 0.05
+#: the test assumes the estimate right: within this many seconds of a GNSS position or velocity
+#: attempt beyond its gate, and with no vision fix fused in as long (vision fusing well makes
+#: the rejected aid the suspect, as in the consequence check's veto), the estimate is the
+#: suspect, and the baro attempts are not fed to the test (only gated; a baro already
+#: inconsistent stays rejected). Without it a landing's IMU error on a real log (dronekit
+#: log171, no vision, 228 s: GNSS and baro both ~5 m off the estimate) was blamed on the
+#: barometer, which then stayed out while the GNSS was gated for the last 14 s
+BARO_TEST_HOLD_S = 1.0
 
 
 def baro_altitude_above_origin_m(

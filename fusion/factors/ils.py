@@ -169,16 +169,45 @@ class IlsBeamMonitor:
       longer readmits a beam whose innovations were all of one sign).
 
     Each state change is returned as words for the filter's event (``None`` otherwise).
+    ``shift_cause`` names the one-signed error in those words (``"a bend"`` for a beam; the
+    filter's barometer instance, keyed ``"baro"``, uses ``"a drift"``).
+
+    **Correlated errors** (``correlated_sigma`` > 0, with ``correlation_s``; the barometer's
+    instance on an autopilot's log or link, ``fusion.factors.baro``): the sensor's error is
+    taken as the white part the filter models (in ``S``) plus a first-order Gauss-Markov part
+    of standard deviation ``correlated_sigma`` (the measurement's unit) and time constant
+    ``correlation_s`` that the filter does not model (cost: ~60 us per attempt against ~5 us
+    white, 20 attempts). The whitened innovations of the last ``n`` attempts are then
+    ``N(0, C)`` with ``C_ij = delta_ij + sigma_c^2 exp(-|t_i - t_j| / tau) / sqrt(S_i S_j)``
+    (exact for that model at the attempts' own times and variances, given to :meth:`consistency`),
+    so the mean-shift statistic is ``|sum z| / sqrt(sum C)`` over the last ``m`` (the same limits),
+    and the NIS sum ``z^T z`` is compared with the quantile of Pearson's three-moment
+    approximation ``c1 + (chi2(h) - h) sqrt(c2 / h)``, ``c_k = tr(C^k)``, ``h = c2^3 / c3^2``
+    (exact in mean, variance and skewness; the chi-square(n) quantile itself when ``C = I``;
+    at 1e-3 within 3.3 % of a Monte Carlo quantile where the two-moment scaled chi-square is
+    1-18 % low, for ``C`` of 20 attempts at 10 and 25 Hz). ``correlated_sigma = 0`` (the
+    default): the white test above, unchanged.
     """
 
     def __init__(self, stuck_samples: int, stuck_min_s: float, window: int, tail: float,
-                 readmit_tail: float) -> None:
+                 readmit_tail: float, shift_cause: str = "a bend", *,
+                 correlated_sigma: float = 0.0, correlation_s: float = 0.0) -> None:
         from collections import deque
 
         from scipy import stats
 
         self.stuck_samples, self.stuck_min_ns = int(stuck_samples), int(stuck_min_s * 1e9)
         self.window = int(window)
+        self.shift_cause = str(shift_cause)
+        sigma_c, tau = float(correlated_sigma), float(correlation_s)
+        if not (math.isfinite(sigma_c) and sigma_c >= 0.0 and math.isfinite(tau) and tau >= 0.0):
+            raise ValueError("correlated_sigma and correlation_s must be finite and >= 0, got "
+                             f"{correlated_sigma!r}, {correlation_s!r}")
+        if sigma_c > 0.0 and tau <= 0.0:
+            raise ValueError("a correlated error (correlated_sigma > 0) needs correlation_s > 0")
+        self.correlated_sigma, self.correlation_s = sigma_c, tau
+        self._tail, self._readmit_tail = float(tail), float(readmit_tail)
+        self._td: dict[str, deque] = {}  # beam -> (t s, 1 / sqrt(S)) of the NIS window's attempts
         self._limit = float(stats.chi2.isf(tail, self.window)) if self.window else math.inf
         self._readmit = float(stats.chi2.isf(readmit_tail, self.window)) if self.window else math.inf
         self._last: dict[str, tuple[float, int, int, int]] = {}  # beam -> (ddm, count, first t, last t)
@@ -199,6 +228,7 @@ class IlsBeamMonitor:
         they were against a state it dropped); the stuck-value check keeps its memory."""
         self._nis.clear()
         self._z.clear()
+        self._td.clear()
         self._since.clear()
         self.inconsistent.clear()
 
@@ -225,12 +255,20 @@ class IlsBeamMonitor:
             change = f"{beam} no longer stuck: DDM changed to {ddm!r} at t={t_ns} ns"
         return is_stuck, change
 
-    def consistency(self, beam: str, nis: float, z: float | None = None) -> tuple[bool, str | None]:
+    def consistency(self, beam: str, nis: float, z: float | None = None, *,
+                    t_ns: int | None = None, variance: float | None = None
+                    ) -> tuple[bool, str | None]:
         """(the beam is rejected as inconsistent, a state change's words or None) after one
         attempt with normalised innovation squared ``nis`` and, when given, whitened innovation
-        ``z = nu / sqrt(S)`` (its sign: the signed mean-shift test)."""
+        ``z = nu / sqrt(S)`` (its sign: the signed mean-shift test). A monitor of correlated
+        errors (``correlated_sigma`` > 0) also needs the attempt's time ``t_ns`` and innovation
+        variance ``variance`` (``S``); without them it raises ValueError."""
         if self.window <= 0 or not math.isfinite(nis):
             return beam in self.inconsistent, None
+        correlated = self.correlated_sigma > 0.0
+        if correlated and (t_ns is None or variance is None or not variance > 0.0):
+            raise ValueError(f"{beam}: a correlated-error monitor needs t_ns and a positive "
+                             f"variance, got {t_ns!r}, {variance!r}")
         h = self._nis.get(beam)
         if h is None:
             h = self._nis[beam] = self._deque(maxlen=self.window)
@@ -243,41 +281,89 @@ class IlsBeamMonitor:
             zs.append(float(z))
         elif zs:
             zs.clear()  # a gap in the signed record: the mean test starts again
+        cov = None  # C of the NIS window's attempts (correlated errors only)
+        if correlated:
+            td = self._td.get(beam)
+            if td is None:
+                td = self._td[beam] = self._deque(maxlen=self.window)
+            td.append((t_ns * 1e-9, 1.0 / math.sqrt(float(variance))))
+            cov = self._correlation(td)
         if beam not in self.inconsistent:
-            if len(h) == self.window and total > self._limit:
+            limit = self._limit if cov is None else self._quadratic_form_quantile(cov, self._tail)
+            if len(h) == self.window and total > limit:
                 self.inconsistent.add(beam)
                 self._since[beam] = 0
+                what = (f"the chi-square({self.window}) limit" if cov is None else
+                        f"the correlated-error limit (sigma_c "
+                        f"{self.correlated_sigma:g}, tau {self.correlation_s:g} s)")
                 return True, (f"{beam} inconsistent: sum of the last {self.window} NIS {total:.1f} "
-                              f"above the chi-square({self.window}) limit {self._limit:.1f} "
+                              f"above {what} {limit:.1f} "
                               "(innovations not white); rejected until a window is consistent")
-            shift = self._mean_shift(zs)
+            shift = self._mean_shift(zs, cov)
             if shift is not None:
-                m, g = shift
+                m, g, sd = shift
                 self.inconsistent.add(beam)
                 self._since[beam] = 0
                 return True, (f"{beam} inconsistent: the last {m} whitened innovations sum to "
-                              f"{g * math.sqrt(m):+.1f}, |sum| / sqrt({m}) = {abs(g):.2f} above "
-                              f"{MEAN_SHIFT_LIMIT:g} (a persistent one-signed error: a bend); "
-                              "rejected until a window is consistent")
+                              f"{g * sd:+.1f}, |sum| / {self._sd_words(m, sd)} = "
+                              f"{abs(g):.2f} above "
+                              f"{MEAN_SHIFT_LIMIT:g} (a persistent one-signed error: "
+                              f"{self.shift_cause}); rejected until a window is consistent")
             return False, None
         self._since[beam] += 1
-        calm_sign = len(zs) < self.window or abs(sum(zs)) / math.sqrt(len(zs)) < MEAN_SHIFT_READMIT
-        if self._since[beam] >= self.window and total < self._readmit and calm_sign:
+        readmit = (self._readmit if cov is None
+                   else self._quadratic_form_quantile(cov, self._readmit_tail))
+        sd = self._sum_sd(len(zs), cov)
+        calm_sign = len(zs) < self.window or abs(sum(zs)) / sd < MEAN_SHIFT_READMIT
+        if self._since[beam] >= self.window and total < readmit and calm_sign:
             self.inconsistent.discard(beam)
-            sign = (f", |sum z| / sqrt({self.window}) {abs(sum(zs)) / math.sqrt(len(zs)):.2f} "
+            sign = (f", |sum z| / {self._sd_words(len(zs), sd)} {abs(sum(zs)) / sd:.2f} "
                     f"below {MEAN_SHIFT_READMIT:g}" if len(zs) == self.window else "")
             return False, (f"{beam} consistent again: sum of the last {self.window} NIS "
-                           f"{total:.1f} below {self._readmit:.1f}{sign}; readmitted")
+                           f"{total:.1f} below {readmit:.1f}{sign}; readmitted")
         return True, None
 
-    def _mean_shift(self, zs) -> tuple[int, float] | None:
-        """(m, sum / sqrt(m)) of the first window length whose mean shift is above the limit."""
+    def _correlation(self, td) -> "np.ndarray":
+        """``C`` (class docstring) of the attempts ``td`` ((t s, 1 / sqrt(S)), oldest first)."""
+        t = np.fromiter((x[0] for x in td), float, len(td))
+        d = np.fromiter((x[1] for x in td), float, len(td))
+        C = np.exp(-np.abs(t[:, None] - t[None, :]) / self.correlation_s)
+        C *= self.correlated_sigma ** 2 * np.outer(d, d)
+        C[np.diag_indices_from(C)] += 1.0
+        return C
+
+    @staticmethod
+    def _quadratic_form_quantile(C: "np.ndarray", tail: float) -> float:
+        """The upper ``tail`` quantile of ``z^T z``, ``z ~ N(0, C)`` (C symmetric): Pearson's
+        three-moment chi-square approximation (class docstring)."""
+        from scipy.special import chdtri
+
+        c1, c2, c3 = float(np.trace(C)), float(np.sum(C * C)), float(np.sum((C @ C) * C))
+        h = c2 ** 3 / c3 ** 2
+        return c1 + (float(chdtri(h, tail)) - h) * math.sqrt(c2 / h)
+
+    @staticmethod
+    def _sum_sd(m: int, C: "np.ndarray | None") -> float:
+        """Standard deviation of the sum of the last ``m`` whitened innovations."""
+        if m <= 0:
+            return 1.0
+        return math.sqrt(m) if C is None else math.sqrt(float(C[-m:, -m:].sum()))
+
+    @staticmethod
+    def _sd_words(m: int, sd: float) -> str:
+        return f"sqrt({m})" if sd == math.sqrt(m) else f"sd {sd:.2f}"
+
+    def _mean_shift(self, zs, C: "np.ndarray | None" = None) -> tuple[int, float, float] | None:
+        """(m, sum / sd, sd) of the first window length whose mean shift is above the limit
+        (``sd``: the sum's standard deviation, ``sqrt(m)`` for white innovations; the last
+        ``m`` of ``C`` when given)."""
         n = len(zs)
         for m in MEAN_SHIFT_WINDOWS:
             if m > self.window or m > n:
                 break
             tail = sum(zs[k] for k in range(n - m, n))
-            g = tail / math.sqrt(m)
+            sd = self._sum_sd(m, C)
+            g = tail / sd
             if abs(g) > MEAN_SHIFT_LIMIT:
-                return m, g
+                return m, g, sd
         return None

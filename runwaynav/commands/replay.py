@@ -191,13 +191,22 @@ def shift_gnss_capture(records: Sequence[Any], latency_ms: float) -> tuple[list[
 #: (the current state is still published at IMU rate); ~2x faster on log171 (docs/analyze.md)
 LOG_PROFILE = {"update_period_s": 0.5, "smoothed_covariance_period_s": 0.0}
 
+#: an autopilot's (consumer-grade) MEMS barometer on a small UAV has an error the white baro
+#: model lacks (propwash, ground effect at takeoff): the Gauss-Markov part of the baro
+#: consistency test's null (``baro_correlated_sigma_m`` m, ``baro_correlation_time_s`` s),
+#: calibrated on log171's baro innovations: the variance of their sums over 1-20 attempts in
+#: its worst regime of normal operation (ground and takeoff, 45-97 s; docs/fusion.md
+#: "Barometer consistency")
+AUTOPILOT_BARO_ERROR = {"baro_correlated_sigma_m": 0.62, "baro_correlation_time_s": 0.57}
+
 
 def options_for_log(options, metadata: Mapping[str, str], profile: bool = False):
     """``options`` with the IMU noise densities the log's metadata gives, where unset, and
     (``profile``, for a recorded MAVLink log run without ``--config``) :data:`LOG_PROFILE`.
     A consumer-grade (autopilot's) IMU also gets the IMU monitor's implausible-rate bound
     raised to the gyro's range, unless configured: a small UAV's rates are not an approach
-    aircraft's.
+    aircraft's; and the same autopilot's barometer the correlated error of
+    :data:`AUTOPILOT_BARO_ERROR` in its consistency test, unless configured.
 
     Returns ``(options, notes)``; each note says what was taken from where.
     """
@@ -232,6 +241,13 @@ def options_for_log(options, metadata: Mapping[str, str], profile: bool = False)
         options = replace(options, imu_monitor=replace(mon, max_rate_radps=mon.gyro_range_radps))
         notes.append(f"IMU monitor: rates up to the gyro range ({mon.gyro_range_radps:g} rad/s) are "
                      "plausible for an autopilot's (small UAV's) consumer-grade IMU")
+    if (metadata.get("imu_grade") == "consumer" and options.baro_correlated_sigma_m == 0.0
+            and options.baro_correlation_time_s == 0.0):  # the defaults: white, the simulator's
+        # log171's takeoff (the baro 2.6 m low at spin-up, 2.9 m high at lift-off) failed the
+        # white test, which then kept the baro out for 58 s (docs/fusion.md)
+        options = replace(options, **AUTOPILOT_BARO_ERROR)
+        notes.append("baro consistency test: an autopilot's barometer, correlated error "
+                     + ", ".join(f"{k} = {v:g}" for k, v in AUTOPILOT_BARO_ERROR.items()))
     return options, notes
 
 

@@ -43,3 +43,15 @@ def test_ils_faults_leave_the_covariance_honest(name):
     assert run.nees_mean < 8.0 and run.nees_inside_95 >= 0.85, run
     assert run.max_error_m < 0.45, run
 
+
+
+def test_baro_drift_leaves_the_covariance_honest():
+    # was (issue 8, 2026-12-15): NEES mean 12.2, 0.60 of the nodes inside the 95 % band (no
+    # fault: 6.6, 1.00): the 0.5 m/s drift was partly followed by the bias state and the
+    # height, each innovation inside the gate (whitened +2..+4, all of one sign). Now the
+    # barometer's windowed consistency and signed mean-shift test (IlsBeamMonitor keyed "baro",
+    # fusion.factors.baro) rejects it 1.2 s after the onset: 6.7, 1.00
+    (run,) = corpus.fault_runs(["baro-drift"])
+    assert run.to_the_end and run.nees_mean is not None
+    assert run.nees_mean < 8.0 and run.nees_inside_95 >= 0.85, run
+    assert run.max_error_m < 0.45, run
