@@ -81,7 +81,8 @@ from fusion.factors.baro import (
     baro_altitude_above_origin_m, baro_factor, baro_model,
 )
 from fusion.factors.gnss import (
-    gnss_position_factor, gnss_position_model, gnss_velocity_factor, gnss_velocity_model,
+    GnssReceiverMonitor, gnss_position_factor, gnss_position_model, gnss_velocity_factor,
+    gnss_velocity_model,
 )
 from fusion.factors.ils import (
     IlsBeamMonitor, glideslope_factor, glideslope_model, localizer_factor, localizer_model,
@@ -120,6 +121,9 @@ _IMU_REASON = {ImuRejection.TIME_BACKWARDS: Reason.TIME_BACKWARDS,
 #: records that are not measurements (images need the vision front-end first)
 _IGNORED = frozenset({"Truth", "FrameTruth", "CameraFrame"})
 _ILS_BEAMS = frozenset({Sensor.LOCALIZER, Sensor.GLIDESLOPE})
+#: aids independent of the GNSS receiver and the IMU that the GNSS consistency test needs fused
+#: within ``lag_s`` (``NavigationFilter._gnss_inconsistent``)
+_GNSS_REFERENCES = frozenset({Sensor.VISION, Sensor.LOCALIZER, Sensor.GLIDESLOPE})
 #: accuracies assumed when a GNSS receiver does not report them (NaN): horizontal, vertical
 #: position (m) and velocity (m/s), 1 sigma
 GNSS_DEFAULT_ACCURACY = (3.0, 5.0, 0.3)
@@ -312,6 +316,11 @@ class NavigationFilter:
                                         correlation_s=options.baro_correlation_time_s)
         self._gnss_gated_ns: int | None = None  # the newest GNSS attempt beyond its gate
         self._vision_fused_ns: int | None = None  # the newest vision fix fused
+        # the GNSS receiver's consistency test (fusion.factors.gnss.GnssReceiverMonitor) and
+        # the last capture time an aid independent of it was fused (_GNSS_REFERENCES)
+        self._gnss_mon = GnssReceiverMonitor(options.gnss_mean_shift_limit,
+                                             options.gnss_consistency_window)
+        self._gnss_reference_ns: int | None = None
         self._reset_state()
 
     # ------------------------------------------------------------------------------------------
@@ -920,6 +929,10 @@ class NavigationFilter:
                 out.append(self._status(m, Reason.INCONSISTENT, nu, S, ratio,
                                         detail=f"NIS {nis:.3g}"))
                 return
+        elif m.sensor in (Sensor.GNSS, Sensor.GNSS_VELOCITY) and self._gnss_inconsistent(m, nu, S):
+            out.append(self._status(m, Reason.INCONSISTENT, nu, S, ratio, detail=(
+                f"NIS {nis:.3g}; the GNSS consistency test rejects the receiver")))
+            return
         if not math.isfinite(ratio) or ratio > 1.0:
             if m.sensor in (Sensor.GNSS, Sensor.GNSS_VELOCITY):  # holds the baro test
                 self._gnss_gated_ns = max(m.t_ns, self._gnss_gated_ns or m.t_ns)
@@ -928,7 +941,40 @@ class NavigationFilter:
         g.add_factor(model.factor, m, self.timeline)  # the timeline: a first fix begins W's chain
         if m.sensor is Sensor.VISION:  # vision fusing well: the baro test is not held
             self._vision_fused_ns = max(m.t_ns, self._vision_fused_ns or m.t_ns)
+        if m.sensor in _GNSS_REFERENCES:
+            self._gnss_reference_ns = max(m.t_ns, self._gnss_reference_ns or m.t_ns)
         out.append(self._status(m, None, nu, S, ratio))
+
+    def _gnss_inconsistent(self, m: _Meas, nu: np.ndarray, S: np.ndarray) -> bool:
+        """The GNSS receiver's consistency test (``fusion.factors.gnss.GnssReceiverMonitor``,
+        ``FusionOptions.gnss_mean_shift_limit``): each velocity attempt, fused or not, goes to
+        the monitor; while it declares the receiver inconsistent, its position and velocity
+        are rejected. The test is against the estimate, so it needs an aid independent of the
+        receiver and the IMU (vision or ILS) fused within ``lag_s``: without one, an
+        inconsistency is as much the IMU's (a saturated or failing IMU: log171's last 14 s) as
+        the receiver's, so nothing is tested and a rejected receiver is readmitted."""
+        mon = self._gnss_mon
+        if not mon.enabled:
+            return False
+        ref = self._gnss_reference_ns
+        if ref is None or m.t_ns - ref > self.options.lag_ns:
+            if mon.inconsistent:
+                mon.reset()
+                self._note("gnss_consistency", "GNSS receiver readmitted: no vision or ILS fused "
+                           f"within {self.options.lag_s:g} s to test it against", m.t_ns)
+            return False
+        if m.sensor is Sensor.GNSS:
+            return bool(mon.inconsistent)
+        rejected, words = mon.velocity(nu, S)
+        for w in words:
+            self._note("gnss_consistency", w, m.t_ns)
+        return rejected
+
+    @property
+    def gnss_rejected_axes(self) -> frozenset[str]:
+        """The velocity axes for which the GNSS consistency test rejects the receiver now
+        (:meth:`_gnss_inconsistent`; empty: not rejected)."""
+        return self._gnss_mon.inconsistent
 
     def _anchor(self, t_ns: int) -> Node | None:
         """The grid node at or before ``t_ns`` (the first node before the first grid node)."""
@@ -1355,6 +1401,8 @@ class NavigationFilter:
         self._ils_mon.reset()  # its innovations were against the state being dropped
         self._baro_mon.reset()
         self._gnss_gated_ns = self._vision_fused_ns = None
+        self._gnss_mon.reset()
+        self._gnss_reference_ns = None
         if keep_imu:
             self.timeline.imu = imu
 

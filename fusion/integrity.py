@@ -813,8 +813,8 @@ class IntegrityMonitor:
         for s in self.subs.values():
             if s.accepts(record, owner):
                 self._sub_outputs(s, s.push(record), out)
-        if owner == "ils" and "ils" in self.subs:
-            self._ils_checked(record, out)
+        if owner in ("ils", "gnss") and owner in self.subs:
+            self._own_test_checked(owner, record, out)
         if isinstance(record, ImuSample):
             t = int(record.t_ns)
             if self._next_status_ns is None:
@@ -825,21 +825,29 @@ class IntegrityMonitor:
                 self._epoch(t, out)
         return out
 
-    def _ils_checked(self, record: Any, out: list[Any]) -> None:
-        """The published filter's own ILS beam checks (stuck value, windowed consistency:
-        ``fusion.factors.ils.IlsBeamMonitor``) reject a beam: that is the ILS's own test
-        failing, so the ILS is excluded from the whole bank at once. Left to the separation
-        tests instead, the sub-solutions that still fuse the faulty ILS separate from the
-        published one that rejects it: measured on a 0.02 DDM glideslope bias, 6 s of HPL alert
-        and a separation-only GNSS detection, with the ILS never excluded."""
-        beams = getattr(self.published.filt, "ils_rejected_beams", frozenset())
-        if not beams:
+    def _own_test_checked(self, sensor: str, record: Any, out: list[Any]) -> None:
+        """The published filter's own test of ``sensor`` rejects it: the ILS beam checks (stuck
+        value, windowed consistency: ``fusion.factors.ils.IlsBeamMonitor``) a beam, or the GNSS
+        receiver's consistency test (``fusion.factors.gnss.GnssReceiverMonitor``) the receiver.
+        That is the sensor's own test failing, so it is excluded from the whole bank at once.
+        Left to the separation tests instead, the sub-solutions that still fuse the faulty
+        sensor separate from the published one that rejects it: measured on a 0.02 DDM
+        glideslope bias, 6 s of HPL alert and a separation-only GNSS detection, with the ILS
+        never excluded; and the published filter's rejected GNSS attempts (``inconsistent``)
+        are no evidence for its innovation test (:func:`nis_of`)."""
+        attr, what = {
+            "ils": ("ils_rejected_beams", "ILS beam checks reject"),
+            "gnss": ("gnss_rejected_axes", "GNSS consistency test rejects the receiver on"),
+        }[sensor]
+        parts = getattr(self.published.filt, attr, frozenset())
+        if not parts:
             return
         t = int(getattr(record, "arrival_t_ns", record.t_ns))
-        out.append(self._event(t, "fault_detected", "ils",
-                               f"the published filter's ILS beam checks reject {', '.join(sorted(beams))}",
-                               {"beams": sorted(beams)}))
-        self._exclude("ils", t, {"ils": 1.0}, {}, None, out)
+        key = "beams" if sensor == "ils" else "axes"
+        out.append(self._event(t, "fault_detected", sensor,
+                               f"the published filter's {what} {', '.join(sorted(parts))}",
+                               {key: sorted(parts)}))
+        self._exclude(sensor, t, {sensor: 1.0}, {}, None, out)
 
     def finish(self) -> list[Any]:
         """End of data: the published solution's tail (sub-solutions' tails are dropped)."""

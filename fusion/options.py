@@ -372,6 +372,22 @@ class FusionOptions:
             when that sum exceeds the chi-square quantile of this upper tail (default 1e-3) ...
         ils_readmit_tail: ... and readmitted once a whole window since then stays below the
             quantile of this tail (default 0.05).
+        gnss_mean_shift_limit: the GNSS receiver's consistency test
+            (``fusion.factors.gnss.GnssReceiverMonitor``: the ILS beams' test on each N/E/D
+            axis of the velocity's whitened innovations ``z = nu / sqrt(S)``, fused or not,
+            run while vision or ILS was fused within ``lag_s``): ``|sum of the last m z| /
+            sqrt(m)`` (m = 5, 10, 20 attempts) above this limit, in white-noise sigmas,
+            declares the receiver inconsistent: its position and velocity are rejected
+            (``inconsistent``) until a window is consistent again. A spoofer's coherent
+            pull-off keeps its sign; real receivers' innovations are correlated and outlast
+            the white limit of the ILS test (4.5): the default 10 is above the largest on the
+            real log171 inside its comparison window (8.09, the vertical velocity at take-off)
+            and on 12 nominal 900 m approaches (3.58) (``docs/reliability.md``); 0 switches
+            it off.
+        gnss_consistency_window: the test's window of attempts (default 20: 4 s at 5 Hz),
+            also the readmission window; the windowed NIS test is the ILS beams' one on the
+            same scaled innovations (the velocity's variance ``(limit / 4.5)^2`` times the
+            reported one).
     """
 
     lag_s: float = 2.0
@@ -432,6 +448,8 @@ class FusionOptions:
     ils_consistency_window: int = 20
     ils_consistency_tail: float = 1e-3
     ils_readmit_tail: float = 0.05
+    gnss_mean_shift_limit: float = 10.0
+    gnss_consistency_window: int = 20
 
     def __post_init__(self) -> None:
         if not 0.2 <= self.lag_s <= 60.0:
@@ -476,6 +494,10 @@ class FusionOptions:
             raise ValueError("ils_stuck_min_s must be >= 0")
         if not (0 < self.ils_consistency_tail < self.ils_readmit_tail < 1):
             raise ValueError("need 0 < ils_consistency_tail < ils_readmit_tail < 1")
+        if not (self.gnss_mean_shift_limit == 0 or 1.0 <= self.gnss_mean_shift_limit <= 1e3):
+            raise ValueError("gnss_mean_shift_limit must be 0 (off) or within [1, 1e3] sigmas")
+        if not 0 <= self.gnss_consistency_window <= 100_000:
+            raise ValueError("gnss_consistency_window must be within [0, 1e5]")
 
     @property
     def gnss_bias_sigma_m(self) -> "np.ndarray":
@@ -649,6 +671,8 @@ class _Fusion(config.Schema):
     ils_consistency_window: int = pydantic.Field(20, ge=0, le=100_000)
     ils_consistency_tail: float = pydantic.Field(1e-3, gt=0, lt=1, allow_inf_nan=False)
     ils_readmit_tail: float = pydantic.Field(0.05, gt=0, lt=1, allow_inf_nan=False)
+    gnss_mean_shift_limit: float = pydantic.Field(10.0, ge=0, le=1e3, allow_inf_nan=False)
+    gnss_consistency_window: int = pydantic.Field(20, ge=0, le=100_000)
 
 
 def _sensor(s: _Sensor) -> SensorFusion:
@@ -700,6 +724,8 @@ def load_fusion_options(path: str | Path) -> FusionOptions:
             ils_stuck_samples=s.ils_stuck_samples, ils_stuck_min_s=s.ils_stuck_min_s,
             ils_consistency_window=s.ils_consistency_window,
             ils_consistency_tail=s.ils_consistency_tail, ils_readmit_tail=s.ils_readmit_tail,
+            gnss_mean_shift_limit=s.gnss_mean_shift_limit,
+            gnss_consistency_window=s.gnss_consistency_window,
         )
     except ValueError as exc:  # cross-field checks (node spacing vs lag, ...)
         text = str(exc)

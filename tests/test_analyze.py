@@ -358,3 +358,41 @@ def test_a_small_uavs_log_raises_the_imu_monitors_rate_bound_unless_configured()
     mine = replace(base, imu_monitor=replace(base.imu_monitor, max_rate_radps=8.0))
     opts, _ = options_for_log(mine, {"imu_grade": "consumer"})
     assert opts.imu_monitor.max_rate_radps == 8.0
+
+
+# --- the GNSS receiver's consistency test on real GNSS ------------------------------------------
+@needs_logs
+def test_gnss_consistency_test_rejects_no_real_gnss_on_log171():
+    """The limit of ``fusion.factors.gnss.GnssReceiverMonitor`` (``gnss_mean_shift_limit``)
+    is calibrated on this log: its GNSS velocity innovations are correlated (lag-1
+    autocorrelation 0.74 / 0.77 / 0.86 N/E/D in the comparison window) and at take-off and in
+    manoeuvres outlast the white-noise limit of the ILS beams' test (4.5) by far. The log has
+    neither vision nor ILS, so the filter does not run the test at all (it needs an aid
+    independent of the receiver and the IMU); the innovations it gives are replayed through
+    the monitor as if it did."""
+    from fusion.factors.gnss import GnssReceiverMonitor
+    from fusion.factors.ils import MEAN_SHIFT_LIMIT
+    from fusion.options import FusionOptions
+    from fusion.outputs import AidStatus
+    from runwaynav.commands import replay
+    from runwaynav.rig import rig_for_log
+
+    log = replay.load_log(LOG171)
+    options, _ = replay.options_for_log(FusionOptions(), log.metadata, profile=True)
+    rig = rig_for_log(log.metadata, log.records)
+    filt = replay.make_filter("graph", options, rig.runway, log.metadata, rig.cameras)
+    run = replay.run_filter(filt, replay.filter_inputs(log.records))
+    gnss = [o for o in run.outputs
+            if isinstance(o, AidStatus) and o.sensor in ("gnss", "gnss_velocity")]
+    assert len(gnss) > 2000 and not any(o.reason == "inconsistent" for o in gnss)
+    # the comparison window of the agreement test: from the first estimate to the tumble (239.2 s)
+    t_end = 239.16e9
+    vel = [o for o in gnss if o.sensor == "gnss_velocity" and o.innovation.size and o.t_ns < t_end]
+    assert len(vel) > 900
+
+    def rejected(limit: float) -> int:
+        mon = GnssReceiverMonitor(limit, options.gnss_consistency_window)
+        return sum(mon.velocity(o.innovation, o.innovation_cov)[0] for o in vel)
+
+    assert rejected(options.gnss_mean_shift_limit) == 0
+    assert rejected(MEAN_SHIFT_LIMIT) > 100  # the white limit: 137 attempts (27 s) rejected

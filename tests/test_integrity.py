@@ -702,3 +702,30 @@ def test_a_detection_after_an_exclusion_holds_the_alert():
     assert cleared and last.alert  # the baro test passed again, the alert held
     ex, latched, cleared, last = runs[False]
     assert not latched and cleared and not last.alert
+
+
+def test_the_published_filters_own_gnss_test_excludes_the_gnss_at_once():
+    """The published filter's GNSS consistency test (fusion.factors.gnss.GnssReceiverMonitor:
+    a spoofer's one-signed velocity innovations) rejects the receiver: that is the GNSS's own
+    test failing, excluded at once like the ILS beam checks' rejection. Left to the bank, its
+    innovation test would no longer see the receiver (``inconsistent`` attempts are no NIS
+    evidence, ``nis_of``)."""
+    res = _sim("septfonds-wide", 11)
+    sc = res.scenario
+    mon = IntegrityMonitor(FusionOptions(), IntegrityOptions(), sc.runway, res.metadata,
+                           {c.camera.name: c.camera for c in sc.cameras})
+    fix = next(r for r in res.records if isinstance(r, GnssFix))
+    out = []
+    mon._own_test_checked("gnss", fix, out)  # the real filter: nothing rejected yet
+    assert out == [] and mon.excluded == []
+
+    class _Rejecting:  # the published filter, its test rejecting the receiver on one axis
+        gnss_rejected_axes = frozenset({"gnss_velocity_east"})
+        ils_rejected_beams = frozenset()
+
+    mon.published.filt = _Rejecting()
+    mon._own_test_checked("gnss", fix, out)
+    assert mon.excluded == ["gnss"] and mon.published.name == "-gnss"
+    assert [e.kind for e in out] == ["fault_detected", "sensor_excluded"]
+    assert "GNSS consistency test" in out[0].reason
+    assert out[0].values["axes"] == ["gnss_velocity_east"]

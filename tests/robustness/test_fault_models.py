@@ -44,7 +44,6 @@ def test_ils_faults_leave_the_covariance_honest(name):
     assert run.max_error_m < 0.45, run
 
 
-
 def test_baro_drift_leaves_the_covariance_honest():
     # was (issue 8, 2026-12-15): NEES mean 12.2, 0.60 of the nodes inside the 95 % band (no
     # fault: 6.6, 1.00): the 0.5 m/s drift was partly followed by the bias state and the
@@ -55,3 +54,50 @@ def test_baro_drift_leaves_the_covariance_honest():
     assert run.to_the_end and run.nees_mean is not None
     assert run.nees_mean < 8.0 and run.nees_inside_95 >= 0.85, run
     assert run.max_error_m < 0.45, run
+
+
+def test_gnss_spoofing_is_rejected_and_leaves_the_covariance_honest():
+    # was: NEES mean 11.5 (0.73 of the nodes inside the 95 % band), max error after the onset
+    # 0.94 m: the slow GNSS error state absorbed the coherent pull-off, the position passed
+    # the gate until 5.6 s after the onset and the velocity (gated from 1.4 s) was dragged
+    # east (0.52 m/s against a 0.026 m/s sigma). Now the receiver's consistency test
+    # (fusion.factors.gnss.GnssReceiverMonitor) rejects it 1.8 s after the onset
+    (run,) = corpus.fault_runs(["gnss-spoofing"])
+    assert run.to_the_end and run.nees_mean is not None
+    assert run.nees_mean < 8.0 and run.nees_inside_95 >= 0.9, run
+    assert run.max_error_m < 0.6, run
+
+
+def _spoofed(drop: tuple[type, ...] = ()) -> tuple[list, int]:
+    from datasets.records import ImuSample
+    from faults import apply_faults, context_for_simulation
+
+    nom = corpus.nominal()
+    faults = dict(corpus.fault_scenarios())["gnss-spoofing"]
+    stream = [r for r in apply_faults(nom.records, faults, context_for_simulation(nom.result))
+              if not isinstance(r, drop)]
+    t0 = min(r.t_ns for r in nom.records if isinstance(r, ImuSample))
+    return stream, t0 + int(corpus.FAULT_ONSET_S * 1e9)
+
+
+def test_gnss_spoofing_rejects_the_receiver_only_against_vision_or_ils():
+    from datasets.records import CameraExposure, IlsDeviation, VisionFix
+    from fusion.outputs import AidStatus, FilterEvent
+    from fuzz.targets import run_filter
+
+    stream, onset = _spoofed()
+    out = run_filter(stream, "spoofed")
+    events = [o for o in out.outputs if isinstance(o, FilterEvent) and o.kind == "gnss_consistency"]
+    assert events and "GNSS receiver inconsistent" in events[-1].message, events
+    t_reject = events[0].t_ns
+    assert onset + 0.5e9 < t_reject < onset + 3e9, (t_reject - onset) / 1e9
+    after = [o for o in out.outputs if isinstance(o, AidStatus)
+             and o.sensor in ("gnss", "gnss_velocity") and o.t_ns > t_reject and o.innovation.size]
+    assert len(after) > 40 and all(o.reason == "inconsistent" for o in after), after[:3]
+    assert not any("readmitted" in e.message for e in events)
+    # against the IMU alone an inconsistency is as much the IMU's as the receiver's (log171's
+    # saturated last seconds): without vision and ILS the test rejects nothing
+    stream, _ = _spoofed(drop=(VisionFix, CameraExposure, IlsDeviation))
+    out = run_filter(stream, "spoofed, GNSS + IMU + baro only")
+    assert out.fused("gnss") > 0
+    assert not any(isinstance(o, AidStatus) and o.reason == "inconsistent" for o in out.outputs)
