@@ -522,15 +522,24 @@ def test_top_view_is_exact_bilinear_resampling():
     assert np.abs(tv.image - ref).max() < 1e-3
 
 
-@pytest.mark.parametrize("distance_m, lateral_m, jitter_px", [(60.0, 0.0, 0.0), (150.0, 4.0, 0.8),
-                                                             (400.0, -6.0, 0.3)])
-def test_compiled_edge_search_equals_the_numpy_reference(distance_m, lateral_m, jitter_px):
+@pytest.mark.parametrize("distance_m, lateral_m, jitter_px, cy_px",
+                         [(60.0, 0.0, 0.0, None), (150.0, 4.0, 0.8, None),
+                          (400.0, -6.0, 0.3, None), (60.0, 1.0, 0.3, 461.5)])
+def test_compiled_edge_search_equals_the_numpy_reference(distance_m, lateral_m, jitter_px, cy_px):
     """The compiled edge search of stage 5 (``vision.kernels.edge_points``, every side in one
     pass, smoothing the searched samples itself) gives the points of the numpy formulation
     (``_edge_points`` on the top view smoothed whole by ``cv2.sepFilter2D``, sides grouped by
     window size) on the top view of a rendered marker, with and without the weight floor and
-    from a homography off by up to ``jitter_px`` (the first round's start)."""
+    from a homography off by up to ``jitter_px`` (the first round's start); ``cy_px`` moves the
+    principal point so that the near edge lies ~4 px above the bottom row (the near sides'
+    windows cut by the image: searched on their valid samples around the middle)."""
+    from datasets.camera import Camera, CameraIntrinsics
+
     cam = small_camera()
+    if cy_px is not None:
+        i = cam.intrinsics
+        cam = Camera("cut", CameraIntrinsics(i.width_px, i.height_px, i.fx_px, i.fy_px, i.cx_px,
+                                             cy_px))
     R, p = approach_pose(distance_m, lateral_m=lateral_m)
     img, corners, _ = render_marker_image(cam, MARKER, R, p, seed=3)
     gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)

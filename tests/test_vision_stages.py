@@ -414,6 +414,136 @@ def test_refinement_undistorts():
     assert np.sqrt(np.mean((ref.corners_px - und) ** 2)) < 0.1
 
 
+@pytest.mark.parametrize("distance_m, gap_px, roll_deg", [(60.0, 4.0, 0.0), (80.0, 4.0, 1.0)])
+def test_bars_whose_near_edge_is_just_above_the_bottom_row_are_all_refined(distance_m, gap_px,
+                                                                          roll_deg):
+    """The marker's near edge ``gap_px`` above the image's bottom row (the principal point moved
+    to put it there), so the near sides' search windows reach past the image: each line is
+    searched on its valid samples around the window's middle and all six bars are refined and
+    detected (was: a line with any sample outside the image gave no point, so no near side
+    did; at 60 m no bar was refined, at 80 m 4 of 6: seed 3 of septfonds-narrow at 93.7 m)."""
+    from datasets.camera import Camera, CameraIntrinsics
+    from vision import MarkerDetector
+
+    R, p = approach_pose(distance_m, lateral_m=1.0, roll_deg=roll_deg)
+    i = small_camera().intrinsics
+    _, und0, _ = render_marker_image(small_camera(), MARKER, R, p)
+    cy = i.cy_px + (i.height_px - 1 - gap_px) - und0[:, :2, 1].max()  # near corners at the gap
+    cam = Camera("bottom", CameraIntrinsics(i.width_px, i.height_px, i.fx_px, i.fy_px, i.cx_px, cy))
+    img, und, _ = render_marker_image(cam, MARKER, R, p, pixel_noise=1.0)
+    assert np.isclose(und[:, :2, 1].max(), i.height_px - 1 - gap_px)
+    gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+    H0 = homography_from_points(MARKER.corners_inR_m().reshape(-1, 3)[:, [0, 2]],
+                                und.reshape(-1, 2)
+                                + np.random.default_rng(1).normal(0, 0.5, (24, 2)))
+    ref = refine_corners(gray, cam, MARKER, H0, RefineOptions())
+    assert np.all(np.isfinite(ref.corners_px))
+    assert np.sqrt(np.mean((ref.corners_px - und) ** 2)) < 0.2
+    det = MarkerDetector(cam, MARKER).detect(img)
+    assert det.detected and det.n_bars == 6, det.reason
+    assert np.abs(det.corners_px - und).max() < 0.6
+
+
+def test_visible_footprint_is_the_image_area_of_the_marker_area_in_front_of_the_camera():
+    """``_footprint_px2`` against counting image pixels: a rectangle in R inside the image, one
+    reaching past its border, and one whose homography puts part of it behind the camera."""
+    from vision.refine import _footprint_px2
+
+    shape = (480, 640)
+    vv, uu = np.mgrid[0:shape[0], 0:shape[1]].astype(float)
+    for H, xr, zr in [(np.array([[10.0, 0, 320], [0, 8.0, 100], [0, 0, 1]]), (-5, 5), (0, 30)),
+                      (np.array([[40.0, 0, 320], [0, 30.0, 300], [0, 0, 1]]), (-15, 15), (0, 30)),
+                      (np.array([[20.0, 0, 320], [0, 5.0, 200], [0, 0.05, 1]]),
+                       (-15, 15), (-40, 20))]:
+        q = np.stack([uu.ravel(), vv.ravel(), np.ones(uu.size)], axis=1) @ np.linalg.inv(H).T
+        x, z = q[:, 0] / q[:, 2], q[:, 1] / q[:, 2]
+        w = (np.stack([x, z, np.ones_like(x)], axis=1) @ H.T)[:, 2] / q[:, 2]  # > 0: in front
+        inside = (x >= xr[0]) & (x <= xr[1]) & (z >= zr[0]) & (z <= zr[1]) & (np.sign(q[:, 2])
+                                                                             * w > 0)
+        assert abs(_footprint_px2(H, xr, zr, shape) - inside.sum()) < 0.02 * inside.sum() + 700
+
+
+def test_the_top_view_of_a_homography_spreading_the_marker_past_the_image_is_bounded():
+    """A (wrong) homography that spreads the marker area over ~4600 x 2400 px with only its
+    far right part (beyond the last bar's far corner, put at (60, 45) px) in the image: the top
+    view is sized by the footprint of that part (at most ``max_footprint_ratio *
+    oversample**2`` samples per footprint pixel), not by the scale at the marker's centre (2.5
+    million samples without the bound), and still samples all of the visible part."""
+    from vision.refine import _footprint_px2, _round_top_view_raw
+
+    cam = small_camera()
+    gray = np.full((480, 640), 80, np.uint8)
+    su, sv = 160.0, 100.0  # px per m
+    xc, zc = MARKER.bars[-1].x_right_m, MARKER.far_z_m
+    H = np.array([[su, 0.0, 60.0 - su * xc], [0.0, sv, 45.0 - sv * zc], [0.0, 0.0, 1.0]])
+    o = RefineOptions()
+    tv, _, _ = _round_top_view_raw(gray, cam, MARKER, H, o)
+    nz, nx = tv.image.shape
+    F = _footprint_px2(H, (tv.x0_m, tv.x0_m + (nx - 1) / tv.sx),
+                       (tv.z0_m, tv.z0_m + (nz - 1) / tv.sz), gray.shape)
+    assert 3e4 < F < 3e5
+    assert tv.image.size <= 1.05 * o.max_footprint_ratio * o.oversample**2 * F
+    # the visible part, F / (su sv) m^2, is all sampled at sx x sz per m^2
+    assert tv.valid.sum() == pytest.approx(F / (su * sv) * tv.sx * tv.sz, rel=0.05)
+    unbounded, _, _ = _round_top_view_raw(gray, cam, MARKER, H,
+                                          RefineOptions(max_footprint_ratio=np.inf))
+    assert unbounded.image.size > 2e6 and unbounded.image.size > 2 * tv.image.size
+
+
+def test_a_homography_with_bars_behind_the_camera_is_refused_before_its_top_view(monkeypatch):
+    """A homography whose horizon (``w = 0``) crosses the marker (bars beyond z_R = 10 m behind
+    the camera) is a PoseError before any top view is built (was: its whole top view went
+    through the per-pixel remap, the path for ``w <= 0``, and then found no bar)."""
+    import vision.refine as refine
+    from vision.pose import PoseError
+
+    remapped = []
+    real_remap = refine._top_view_remap
+    monkeypatch.setattr(refine, "_top_view_remap",
+                        lambda *args: remapped.append(1) or real_remap(*args))
+    H = np.array([[30.0, 0.0, 320.0], [0.0, 20.0, 100.0], [0.0, -0.1, 1.0]])
+    with pytest.raises(PoseError, match="behind the camera"):
+        refine_corners(np.full((480, 640), 80, np.uint8), small_camera(), MARKER, H)
+    assert remapped == []
+
+
+def test_a_round_whose_homography_puts_a_bar_behind_the_camera_is_refused(monkeypatch):
+    """The close benchmark's 20 m frame (the marker past the image, rejected): a wrong match
+    confirms junk in its first refinement round whose homography puts bars behind the camera;
+    that round is refused before its top view (was: the whole top view, 1441 x 1711, through
+    the per-pixel remap, 105 ms of the frame's 174)."""
+    from datasets.render.renderer import Renderer, camera_pose_on_approach
+    from datasets.scenario import load_scenario
+    from vision import MarkerDetector
+    import vision.refine as refine
+
+    sc = load_scenario("septfonds-wide")
+    cam = sc.cameras[0].camera
+    assert not cam.intrinsics.has_distortion  # so a top view in front takes warpPerspective
+    R, p = camera_pose_on_approach(20.0, 12.0 + 20.0 * np.tan(np.radians(3.0)), 3.0, -1.0, -9.0,
+                                   1.0)  # benchmarks/bench_vision.py's close frames, nearest
+    frame = Renderer(cam, sc.runway, sc.render[0], seed=0).render(R, p, frame_id=16)
+    img = cv2.imdecode(np.frombuffer(frame.encode(), np.uint8), cv2.IMREAD_UNCHANGED)
+    corners = sc.runway.marker.corners_inR_m()[:, :, [0, 2]].reshape(-1, 2)
+    seen, remapped = [], []
+    real_round, real_remap = refine._round_top_view_raw, refine._top_view_remap
+
+    def round_top_view(gray, camera, marker, H, o):
+        seen.append(float(np.min(np.c_[corners, np.ones(len(corners))] @ H[2])))
+        return real_round(gray, camera, marker, H, o)
+
+    def remap(*args):
+        remapped.append(args[3] * args[4])
+        return real_remap(*args)
+
+    monkeypatch.setattr(refine, "_round_top_view_raw", round_top_view)
+    monkeypatch.setattr(refine, "_top_view_remap", remap)
+    det = MarkerDetector(cam, sc.runway.marker).detect(img)
+    assert not det.detected
+    assert seen and min(seen) > 0.0  # every top view of a homography with the bars in front
+    assert remapped == []
+
+
 def test_shifted_contrasts_show_the_bars_under_each_reading():
     """Under the true homography every bar is bright; under the reading moved by one spacing
     (4.5 m: bars 0, 1, 3, 4 taken for 1, 2, 4, 5) positions 0 (off the pattern, on the grass)

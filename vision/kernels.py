@@ -63,7 +63,10 @@ def edge_points(image: np.ndarray, valid: np.ndarray, H: np.ndarray,
     (``d * top_px[s]``) or where a sample is not ``valid``; two mean-shift steps of the
     centroid window ``+-moment[s]``; then the centroid of the differences weighed by their
     excess over ``floor_frac[s]`` of the window's largest, taken at the undistorted image
-    positions (through ``H``) of the midpoints between samples.
+    positions (through ``H``) of the midpoints between samples. Where the window reaches past
+    the image (samples not ``valid``), the line is searched on the run of valid samples around
+    the window's middle, if that still holds ``2 moment[s] + 4`` samples and more than half the
+    window (the near edge of a marker at the bottom of the frame).
 
     Returns ``(uv (n, 2), side (n,))`` of the lines that gave a point.
     """
@@ -84,58 +87,70 @@ def edge_points(image: np.ndarray, valid: np.ndarray, H: np.ndarray,
         p0 = start[s]
         acr = across[s]
         d = np.empty(D, np.float32)
+        mid = npos // 2
+        run_min = max(2 * m + 4, npos // 2 + m + 2)
         for line in range(line_lo[s], line_hi[s] + 1):
-            ok = True
+            # the run of valid samples a .. b - 1 around the window's middle (one pass, as
+            # the all-valid test it replaces: a window inside the image is the common case)
+            a = 0
+            b = npos
             if acr:
                 for j in range(npos):
                     if not valid[line, p0 + j]:
-                        ok = False
-                        break
-                if not ok:
-                    continue
+                        if j < mid:
+                            a = j + 1
+                        else:
+                            b = j
+                            break
+            else:
+                for j in range(npos):
+                    if not valid[p0 + j, line]:
+                        if j < mid:
+                            a = j + 1
+                        else:
+                            b = j
+                            break
+            if b - a < run_min or b <= mid:
+                continue
+            lo_d, hi_d = a, b - 1  # differences lo_d .. hi_d - 1
+            if acr:
                 up, dn = max(line - 1, 0), min(line + 1, n_rows - 1)
-                prev = (k1 * image[up, p0] + k1 * image[dn, p0]) + k2 * image[line, p0]
-                for j in range(D):
+                prev = (k1 * image[up, p0 + a] + k1 * image[dn, p0 + a]) + k2 * image[line, p0 + a]
+                for j in range(lo_d, hi_d):
                     col = p0 + j + 1
                     cur = (k1 * image[up, col] + k1 * image[dn, col]) + k2 * image[line, col]
                     d[j] = sg * (cur - prev)
                     prev = cur
             else:
-                for j in range(npos):
-                    if not valid[p0 + j, line]:
-                        ok = False
-                        break
-                if not ok:
-                    continue
                 lf, rt = max(line - 1, 0), min(line + 1, n_cols - 1)
-                prev = (k1 * image[p0, lf] + k1 * image[p0, rt]) + k2 * image[p0, line]
-                for j in range(D):
+                prev = (k1 * image[p0 + a, lf] + k1 * image[p0 + a, rt]) + k2 * image[p0 + a, line]
+                for j in range(lo_d, hi_d):
                     row = p0 + j + 1
                     cur = (k1 * image[row, lf] + k1 * image[row, rt]) + k2 * image[row, line]
                     d[j] = sg * (cur - prev)
                     prev = cur
-            # strongest step away from the ends (first maximum, as numpy's argmax)
-            k = m
-            best = d[m]
-            for j in range(m + 1, D - m):
+            # strongest step away from the run's ends (first maximum, as numpy's argmax)
+            k = lo_d + m
+            best = d[k]
+            for j in range(lo_d + m + 1, hi_d - m):
                 if d[j] > best:
                     best = d[j]
                     k = j
             if not (np.float32(best * np.float32(top_px[s])) >= min_strength):
                 continue
-            if not (k > m and k < D - m - 1):
+            if not (k > lo_d + m and k < hi_d - m - 1):
                 continue
             for _ in range(2):  # mean shift: centre the window on the centroid
                 sw = 0.0
                 swi = 0.0
                 for o in range(-m, m + 1):
-                    i = min(max(k + o, 0), D - 1)
+                    i = min(max(k + o, lo_d), hi_d - 1)
                     w = float(max(d[i], np.float32(0.0)))
                     sw += w
                     swi += w * i
                 if sw > 0:
                     c = swi / sw
-                    k = int(min(max(np.rint(c), m), D - 1 - m))
+                    k = int(min(max(np.rint(c), lo_d + m), hi_d - 1 - m))
             wmax = d[k - m]
             for o in range(-m + 1, m + 1):
                 wmax = max(wmax, d[k + o])

@@ -4,7 +4,10 @@ From the homography ``H_RtoU`` of the matched bar corners (marker plane ``(x_R, 
 undistorted pixels), the marker area is resampled into a *top view*: an axis-aligned grid in
 ``(x_R, z_R)``, each cell looked up through ``H_RtoU`` and the lens distortion in the original
 image (``cv2.remap``, bilinear), i.e. undistortion happens in the same step. The grid is sampled
-``oversample`` times finer than the image along each axis, so no image resolution is lost.
+``oversample`` times finer than the image along each axis, so no image resolution is lost, but
+holds at most ``max_footprint_ratio * oversample**2`` samples per image pixel of the marker
+area's footprint in the image (more would only interpolate); a homography that puts a bar
+behind the camera is refused before its top view.
 
 In the top view every bar is an axis-aligned rectangle at a known place, so the bar detection is
 repeated there at full resolution: for each of the four sides of every marker bar (also the bars
@@ -46,6 +49,16 @@ class RefineOptions:
         oversample: top-view samples per image pixel along each axis (default 2).
         min_px_per_m, max_px_per_m: limits of the top-view scale, px/m (defaults 2, 60).
         max_side_px: largest top-view side, px (default 2000).
+        max_footprint_ratio: the top view holds at most this many times ``oversample**2``
+            samples per image pixel of the marker area's footprint in the image (the part in
+            front of the camera and inside the frame); a larger one is resampled coarser
+            (default 2; correct matches use 2-4 samples per pixel, ``oversample**2`` where the
+            scale is uniform; a wrong match's homography can put a top view of millions of
+            samples over a sliver of the image, docs/vision.md).
+        footprint_free_samples: top views of up to this many samples are not rescaled by
+            ``max_footprint_ratio`` (default 250000, ~2 ms of resampling: the scale floor
+            ``min_px_per_m`` deliberately oversamples the far marker, 10-30 samples per image
+            pixel in top views of a few 10^4 samples).
         margin_frac: top-view margin around the marker, fraction of the bar width / length
             (default 1.0 laterally, 0.3 along the runway; see ``margin_frac_z``).
         margin_frac_z: margin along ``z_R``, fraction of the bar length (default 0.3).
@@ -80,6 +93,8 @@ class RefineOptions:
     min_px_per_m: float = 2.0
     max_px_per_m: float = 60.0
     max_side_px: int = 2000
+    max_footprint_ratio: float = 2.0
+    footprint_free_samples: int = 250_000
     margin_frac: float = 1.0
     margin_frac_z: float = 0.3
     corner_frac: float = 0.15
@@ -101,6 +116,8 @@ class RefineOptions:
             raise ValueError("RefineOptions: corner_frac in [0, 0.5), search fractions > 0")
         if self.min_points < 2 or self.iterations < 1 or self.max_side_px < 16:
             raise ValueError("RefineOptions: min_points >= 2, iterations >= 1, max_side_px >= 16")
+        if not (self.max_footprint_ratio > 0.0 and self.footprint_free_samples >= 0):
+            raise ValueError("RefineOptions: max_footprint_ratio > 0, footprint_free_samples >= 0")
         if not 0.0 <= self.weight_floor_frac < 1.0:
             raise ValueError("RefineOptions: weight_floor_frac must be in [0, 1)")
 
@@ -205,6 +222,60 @@ def _top_view_remap(gray, camera, T, nx, nz, x0m, z0m, sx, sz) -> _TopView:
     return _TopView(img, valid, x0m, z0m, float(sx), float(sz))
 
 
+def _visible_polygon(q: np.ndarray, width_px: int, height_px: int) -> np.ndarray:
+    """The part of the convex polygon with homogeneous undistorted-pixel vertices ``q`` (n, 3)
+    that lies in front of the camera (``w > 0``) and inside the image rectangle
+    ``[0, width_px - 1] x [0, height_px - 1]``, as (k, 2) pixels (k = 0: none of it).
+
+    Sutherland-Hodgman clipping against the five half-spaces in homogeneous coordinates, so a
+    vertex behind the camera or near ``w = 0`` is never divided by its ``w``. With lens
+    distortion the rectangle stands for the image's border in undistorted pixels (an
+    approximation: the border is curved there)."""
+    q = np.asarray(q, np.float64)
+    eps = 1e-12 * float(np.max(np.abs(q))) if q.size else 0.0
+    planes = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [-1.0, 0.0, width_px - 1.0],
+                       [0.0, 1.0, 0.0], [0.0, -1.0, height_px - 1.0]])
+    offset = np.array([eps, 0.0, 0.0, 0.0, 0.0])
+    poly = [v for v in q]
+    for n, e in zip(planes, offset):
+        out = []
+        for a, b in zip(poly, poly[1:] + poly[:1]):
+            da, db = float(n @ a) - e, float(n @ b) - e
+            if da >= 0.0:
+                out.append(a)
+            if (da >= 0.0) != (db >= 0.0):
+                out.append(a + (da / (da - db)) * (b - a))
+        poly = out
+        if len(poly) < 3:
+            return np.zeros((0, 2))
+    p = np.array(poly)
+    return p[:, :2] / p[:, 2:3]
+
+
+def _polygon_area(poly: np.ndarray) -> float:
+    """Area of a simple polygon (k, 2) (shoelace), 0 for fewer than three vertices."""
+    if len(poly) < 3:
+        return 0.0
+    x, y = poly[:, 0], poly[:, 1]
+    return 0.5 * abs(float(x[:-1] @ y[1:] - y[:-1] @ x[1:] + x[-1] * y[0] - y[-1] * x[0]))
+
+
+def _footprint_px2(H: np.ndarray, x_range_m, z_range_m, shape: tuple[int, int]) -> float:
+    """Area, undistorted px^2, of the image (through ``H``) of the rectangle ``x_range_m x
+    z_range_m`` in R, as far as it lies in front of the camera and inside the image of
+    ``shape`` (rows, columns)."""
+    x0, x1 = float(x_range_m[0]), float(x_range_m[1])
+    z0, z1 = float(z_range_m[0]), float(z_range_m[1])
+    q = np.array([[x0, z0, 1.0], [x1, z0, 1.0], [x1, z1, 1.0], [x0, z1, 1.0]]) @ H.T
+    if q[:, 2].min() > 0.0:
+        uv = q[:, :2] / q[:, 2:3]
+        if uv.min() >= 0.0 and uv[:, 0].max() <= shape[1] - 1 and uv[:, 1].max() <= shape[0] - 1:
+            # all of it in the image: half the cross product of the diagonals
+            (a, b), (c, d), (e, f), (g, k) = uv.tolist()
+            return 0.5 * abs((e - a) * (k - d) - (f - b) * (g - c))
+    return _polygon_area(_visible_polygon(q, shape[1], shape[0]))
+
+
 def _to_image(H: np.ndarray, x: np.ndarray, z: np.ndarray) -> np.ndarray:
     q = np.stack([x, z, np.ones_like(x)], axis=-1) @ H.T
     return q[..., :2] / q[..., 2:3]
@@ -238,7 +309,11 @@ def _edge_points(tv: _TopView, img: np.ndarray, H: np.ndarray, sides: list[_Side
     is the "area" edge position along the image line, exact for an area-sampled step and free
     of the top view's non-uniform scale (a centroid in top-view coordinates is biased where the
     perspective compresses one side). Sides with the same window length and centroid window
-    are searched together in one vectorised pass.
+    are searched together in one vectorised pass. Where a window reaches past the image, the
+    line is searched on the run of valid samples around the window's middle if it holds
+    ``2 moment + 4`` samples and more than half the window (the near edge of a marker just
+    above the image's bottom row: seed 3 of septfonds-narrow at 93.7 m, where a line with any
+    sample outside the image was dropped and so every near side, docs/vision.md).
     """
     out_uv, out_side = [], []
     groups: dict[tuple[int, int], list[_Side]] = {}
@@ -256,29 +331,42 @@ def _edge_points(tv: _TopView, img: np.ndarray, H: np.ndarray, sides: list[_Side
         pos = starts[:, None] + np.arange(n_pos)[None, :]
         if across:
             V = img[lines[:, None], pos]
-            ok = tv.valid[lines[:, None], pos].all(axis=1)
+            valid = tv.valid[lines[:, None], pos]
         else:
             V = img[pos, lines[:, None]]
-            ok = tv.valid[pos, lines[:, None]].all(axis=1)
+            valid = tv.valid[pos, lines[:, None]]
+        # where the window reaches past the image: the run of valid samples a .. b - 1 around
+        # its middle, if it still holds 2 m + 4 samples and more than half the window
+        mid = n_pos // 2
+        j = np.arange(n_pos)[None, :]
+        bad = ~valid
+        a = np.max(np.where(bad & (j < mid), j + 1, 0), axis=1)
+        b = np.min(np.where(bad & (j > mid), j, n_pos), axis=1)
+        ok = valid[:, mid] & (b - a >= max(2 * m + 4, n_pos // 2 + m + 2))
+        lo_d, hi_d = a, b - 1  # the differences lo_d .. hi_d - 1 of the run
         d = sign[:, None] * (V[:, 1:] - V[:, :-1])  # at pos + 0.5, grey levels per top-view px
         D = d.shape[1]
-        k = np.argmax(d[:, m:D - m], axis=1) + m
+        jd = np.arange(D)[None, :]
+        inside = (jd >= lo_d[:, None] + m) & (jd < hi_d[:, None] - m)
+        k = np.argmax(np.where(inside, d, -np.inf), axis=1)
         r = np.arange(len(lines))
         peak = d[r, k] * top_px_per_image_px  # grey levels per image px
-        keep = ok & (peak >= min_strength) & (k > m) & (k < D - m - 1)
+        keep = ok & (peak >= min_strength) & (k > lo_d + m) & (k < hi_d - m - 1)
         if not keep.any():
             continue
         lines, k, starts, index = lines[keep], k[keep], starts[keep], index[keep]
+        lo, hi = lo_d[keep][:, None], hi_d[keep][:, None]
         dk = d[keep]
         rows = np.arange(len(k))[:, None]
         offs = np.arange(-m, m + 1)[None, :]
         for _ in range(2):  # mean shift: centre the window on the centroid, not the first max
-            win = np.clip(k[:, None] + offs, 0, D - 1)
+            win = np.clip(k[:, None] + offs, lo, hi - 1)
             w = np.maximum(dk[rows, win], 0.0)
             sw = w.sum(axis=1, dtype=np.float64)  # float64 sums: independent of the order
             with np.errstate(invalid="ignore", divide="ignore"):
                 c = (w * win).sum(axis=1) / sw
-            k = np.where(sw > 0, np.clip(np.rint(c), m, D - 1 - m), k).astype(int)
+            k = np.where(sw > 0, np.clip(np.rint(c), lo[:, 0] + m, hi[:, 0] - 1 - m),
+                         k).astype(int)
         win = k[:, None] + offs
         # weights: the steps above floor_frac of the line's largest one (low-level texture on
         # one side of the edge would pull the centroid towards that side)
@@ -434,15 +522,31 @@ def _round_top_view_raw(gray: np.ndarray, camera: Camera, marker, H: np.ndarray,
     sz = float(np.clip(o.oversample * px_z, o.min_px_per_m, o.max_px_per_m))
     sx = min(sx, o.max_side_px / (x_hi - x_lo))
     sz = min(sz, o.max_side_px / (z_hi - z_lo))
-    # the margins must hold the search and centroid windows of the outer sides; at most half
-    # the marker each (a homography that shrinks the marker far below a pixel made them, and so
-    # the top view, unbounded: 51 TiB asked for, the image fuzzer's finding), so the top view
-    # has at most 2 max_side_px per side
-    mx = min(o.search_frac * wmin + o.moment_px / px_x + 3.0 / sx, 0.5 * (x_hi - x_lo))
-    mz = min(o.search_frac_z * lmin + o.moment_px / px_z + 3.0 / sz, 0.5 * (z_hi - z_lo))
-    tv = top_view(gray, camera, H, (min(x_lo, bars[0].x_left_m - mx),
-                                    max(x_hi, bars[-1].x_right_m + mx)),
-                  (min(z_lo, -mz), max(z_hi, marker.far_z_m + mz)), (sx, sz))
+    for rescaled in (False, True):
+        # the margins must hold the search and centroid windows of the outer sides; at most
+        # half the marker each (a homography that shrinks the marker far below a pixel made
+        # them, and so the top view, unbounded: 51 TiB asked for, the image fuzzer's finding),
+        # so the top view has at most 2 max_side_px per side
+        mx = min(o.search_frac * wmin + o.moment_px / px_x + 3.0 / sx, 0.5 * (x_hi - x_lo))
+        mz = min(o.search_frac_z * lmin + o.moment_px / px_z + 3.0 / sz, 0.5 * (z_hi - z_lo))
+        xr = (min(x_lo, bars[0].x_left_m - mx), max(x_hi, bars[-1].x_right_m + mx))
+        zr = (min(z_lo, -mz), max(z_hi, marker.far_z_m + mz))
+        if rescaled:
+            break
+        # at most max_footprint_ratio * oversample^2 samples per image pixel of the area's
+        # visible footprint (above footprint_free_samples): the image holds no more detail
+        # than that, and a wrong match's homography can spread a top view of millions of
+        # samples over a sliver of the image
+        n_samples = (xr[1] - xr[0]) * sx * (zr[1] - zr[0]) * sz
+        if n_samples <= o.footprint_free_samples:
+            break
+        cap = max(o.max_footprint_ratio * o.oversample**2 * _footprint_px2(H, xr, zr, gray.shape),
+                  float(o.footprint_free_samples))
+        if n_samples <= cap:
+            break
+        f = np.sqrt(cap / n_samples)
+        sx, sz = max(o.min_px_per_m, sx * f), max(o.min_px_per_m, sz * f)
+    tv = top_view(gray, camera, H, xr, zr, (sx, sz))
     return tv, px_x, px_z
 
 
@@ -523,11 +627,22 @@ def refine_corners(gray: np.ndarray, camera: Camera, marker, H_RtoU: np.ndarray,
     # corner c of bar b is the intersection of sides (0 left, 1 right, 2 near, 3 far)
     pair_a = 4 * np.arange(B)[:, None] + np.array([0, 1, 1, 0])[None, :]
     pair_b = 4 * np.arange(B)[:, None] + np.array([2, 2, 3, 3])[None, :]
+    corners_xz1 = np.concatenate([marker.corners_inR_m()[:, :, [0, 2]].reshape(-1, 2),
+                                  np.ones((4 * B, 1))], axis=1)
     for it in range(int(o.iterations)):
         # the weight floor only on the near / far sides (the bar height) and in the last round:
         # the earlier rounds (which place the top view and decide which bars are confirmed)
         # keep the plain centroid
         floor = o.weight_floor_frac if it == int(o.iterations) - 1 else 0.0
+        # a homography that puts a bar behind the camera (w <= 0 at a corner: no view of the
+        # marker from an approach, where all of it lies ahead) is refused before its top view:
+        # a wrong match's first round can confirm junk whose homography does (the close
+        # benchmark's 20 m frame: a 1441 x 1711 top view through the per-pixel remap, 105 ms)
+        w = corners_xz1 @ H[2]
+        if not np.all(np.isfinite(w)):
+            raise PoseError("degenerate homography: not finite at the bar corners")
+        if not np.all(w > 0.0):
+            raise PoseError("the homography puts a bar of the marker behind the camera")
         tv, px_x, px_z = _round_top_view_raw(gray, camera, marker, H, o)
         # every side of every bar in one compiled pass, the 1-2-1 smoothing of the searched
         # samples included (vision.kernels; _edge_points on the smoothed copies of
