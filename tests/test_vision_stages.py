@@ -324,6 +324,72 @@ def test_too_few_bars_are_rejected():
     assert gap.accepted and gap.assignment.tolist() == [0, -1, 1, -1, -1, 2]
 
 
+# the candidates of septfonds-wide seed 2's frame at 414.2 m (distorted px, rounded): the six
+# bars, 6 x 5 px, whose goodness is mostly the scans' 2 px quantisation of the segment ends, and
+# two strokes of the runway numerals, 12 x 6 px and nearly perfect rectangles, 31 px apart and
+# 42 px beyond the bars' near edges
+_WIDE_414_CORNERS = [
+    [[915.7, 693.8], [923.0, 690.0], [924.0, 685.2], [917.9, 685.4]],
+    [[935.5, 690.3], [941.6, 690.7], [942.4, 684.7], [936.1, 685.3]],
+    [[954.2, 690.0], [960.5, 689.6], [960.6, 684.4], [954.6, 684.4]],
+    [[978.7, 689.0], [985.5, 689.3], [984.9, 683.8], [979.7, 683.8]],
+    [[997.7, 687.4], [1004.5, 691.4], [1003.4, 683.0], [997.2, 683.0]],
+    [[1016.3, 686.4], [1023.5, 689.8], [1022.2, 685.0], [1015.2, 681.9]],
+    [[947.4, 648.6], [959.7, 648.6], [959.9, 642.7], [948.1, 643.0]],
+    [[978.1, 648.1], [990.3, 647.8], [989.4, 642.0], [977.4, 642.2]]]
+_WIDE_414_BEYOND_PX = [4.4, 10.8, 6.8, 10.6, 4.4, 14.0, 3.4, 5.3]
+_WIDE_414_UNEQUAL = [0.401, 0.041, 0.011, 0.083, 0.428, 0.007, 0.004, 0.001]
+
+
+def _wide_414(keep):
+    keep = list(keep)
+    sides = ("LRBT",) * 4 + ("LRB", "LRBT", "LRBT", "LRBT")
+    return Quads(np.array(_WIDE_414_CORNERS)[keep], np.array(_WIDE_414_BEYOND_PX)[keep],
+                 np.array(_WIDE_414_UNEQUAL)[keep], tuple(sides[i] for i in keep))
+
+
+def test_small_bars_are_not_rejected_for_their_quantisation():
+    # the route is the seed's: the two numeral strokes (four bars missing) are cheapest, and the
+    # top view refutes them (the detector's next attempt drops their candidates)
+    first = match_marker(_wide_414(range(8)), XC, WB)
+    assert first.accepted and set(first.assignment[first.assignment >= 0].tolist()) == {6, 7}
+    # without them the route is true bars 1-3; by the seed's terms they cost 0.47 per bar, over
+    # the threshold: the frame was lost (docs/vision.md)
+    bars = _wide_414(range(6))
+    seed_terms = match_marker(bars, XC, WB, MatchOptions(noise_px=0.0))
+    assert seed_terms.assignment.tolist() == [-1, 1, 2, 3, -1, -1]
+    assert not seed_terms.accepted and seed_terms.cost_per_bar > 0.45
+    # noise-normalised, the same route is well inside it
+    m = match_marker(bars, XC, WB)
+    assert m.accepted and m.assignment.tolist() == [-1, 1, 2, 3, -1, -1]
+    assert m.cost == pytest.approx(seed_terms.cost)  # the route's cost is the seed's
+    assert m.cost_per_bar < 0.5 * MatchOptions().max_cost_per_bar
+
+
+def test_noise_normalisation_leaves_large_bars_at_the_seed_terms():
+    # 0.3 px corner noise on the marker: every term of the threshold's cost keeps between
+    # L^2 / (L^2 + noise_px^2) of its weight for the smallest and the largest reference length
+    # L (the bars' widths and heights); at 30 m (bars ~45 px wide, taller) that is >= 0.95, at
+    # 300 m (~5 x 3-4 px) <= 0.25
+    n2 = MatchOptions().noise_px ** 2
+    rng = np.random.default_rng(3)
+    for distance_m in (30.0, 300.0):
+        bars = _marker_quads(distance_m)
+        q = _quads(bars + rng.normal(0, 0.3, bars.shape))
+        c = q.corners_px
+        w = 0.5 * (np.linalg.norm(c[:, 1] - c[:, 0], axis=1)
+                   + np.linalg.norm(c[:, 2] - c[:, 3], axis=1))
+        h = np.linalg.norm(0.5 * (c[:, 2] + c[:, 3]) - 0.5 * (c[:, 0] + c[:, 1]), axis=1)
+        L = np.concatenate([w, h])
+        lo, hi = (x**2 / (x**2 + n2) for x in (L.min(), L.max()))
+        assert (lo >= 0.95) if distance_m == 30.0 else (hi <= 0.25)
+        damped = match_marker(q, XC, WB)
+        seed_terms = match_marker(q, XC, WB, MatchOptions(noise_px=0.0))
+        assert damped.assignment.tolist() == seed_terms.assignment.tolist() == list(range(6))
+        assert seed_terms.cost_per_bar == pytest.approx(seed_terms.cost / 6, rel=1e-9)
+        assert lo * seed_terms.cost_per_bar <= damped.cost_per_bar <= hi * seed_terms.cost_per_bar
+
+
 def test_direction_term_follows_the_vanishing_point():
     from vision.matching import direction_cos
 

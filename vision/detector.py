@@ -37,7 +37,7 @@ from vision.chains import ChainOptions, chain_segments_many
 from vision.edges import EdgeKind, EdgeOptions, column_scan, row_scan
 from vision.image import ImageError, to_gray_u8
 from vision.kernels import warm_up as warm_up_kernels
-from vision.matching import Match, MatchOptions, match_marker
+from vision.matching import MatchOptions, match_marker
 from vision.pose import (PoseError, PoseFit, consistent_pose_covariance, homography_from_points,
                          ippe_poses, key_features,
                          key_features_jacobian, pose_from_homography, refine_pose)
@@ -237,8 +237,9 @@ class MarkerDetector:
                 m = match_marker(sub, self._x_centre_m, self._width_m, o.match)
                 if not m.accepted:
                     break
-                m = Match(True, "", np.where(m.assignment >= 0, idx[np.maximum(m.assignment, 0)],
-                                             -1), m.cost, len(quads))
+                m = replace(m, assignment=np.where(m.assignment >= 0,
+                                                   idx[np.maximum(m.assignment, 0)], -1),
+                            n_candidates=len(quads))
                 # the reading under which the image shows the most bars is refined first
                 # (vision.refine.reading_order; a symmetric pattern's readings tie in the DP)
                 readings = self._shifted_assignments(m.assignment)

@@ -22,9 +22,18 @@ missing). The cost of a route is the sum of
   along bar i's near edge ``u_i``, because the near edges of all bars lie on one line;
 
 plus ``missing_penalty`` per missing bar. The minimum-cost route is the match. It is rejected
-(the marker is taken as absent) when it has fewer than ``min_matched`` bars or when its cost
-without the missing-bar penalties, per matched bar, exceeds ``max_cost_per_bar``. The seed's rule
-that at most half of the marker may be missing is applied to the bars the top-view refinement
+(the marker is taken as absent) when it has fewer than ``min_matched`` bars or when its
+*noise-normalised* cost without the missing-bar penalties, per matched bar, exceeds
+``max_cost_per_bar``: every term is a relative error ``e / L`` (or its square) of the
+candidates' edges, and the row and column scans (every second line) quantise the segment ends
+by 2 px, an error of fixed size in px, so the true marker's cost grows as its bars shrink (the
+goodness of a bar 3-5 px on its smaller side is 0.32-0.34 on average, of one 14-50 px 0.03).
+For the threshold each term is weighed by ``L^2 / (L^2 + noise_px^2)`` with its reference
+length ``L`` (a candidate's smaller side for its goodness, the pair's mean width for the size
+and ``R_WD`` terms, their mean height for the direction and height terms), which keeps the
+true marker's cost per bar about the same at every size; the route itself is chosen by the
+seed's terms, whose goodness keeps poorly outlined candidates out of the homography. The seed's
+rule that at most half of the marker may be missing is applied to the bars the top-view refinement
 confirms (``vision.detector``): at close range the steep side edges of the outer bars escape the
 row scans, so a match of two inner bars is let through to be verified there.
 """
@@ -56,11 +65,18 @@ class MatchOptions:
             view cost 1.2 per succession, docs/vision.md).
         w_ratio: weight of the R_WD term (default 4).
         missing_penalty: cost of a missing bar (default 0.6).
-        max_cost_per_bar: the match is rejected above this cost (without missing penalties) per
-            matched bar (default 0.45; the top-view check behind it rejects what slips through).
+        max_cost_per_bar: the match is rejected above this noise-normalised cost (without
+            missing penalties) per matched bar (default 0.45; the top-view check behind it
+            rejects what slips through).
         min_matched: fewest matched bars (default 2).
         max_candidates: the candidates with the best goodness are kept when there are more
             (default 300).
+        noise_px: the reference length, px, below which the scan's quantisation dominates a
+            term, for the threshold's noise normalisation (default 10: with it the mean
+            goodness and ``R_WD`` cost of the true bars' candidates is flattest over their
+            size, 2-100 px, on septfonds-wide and -narrow seeds 1-2, docs/vision.md; 0 gives
+            the seed's terms). Until 2026-12-15 the threshold took the seed's terms, and
+            the true bars of the wide camera at 400-600 m (6 x 5 px) cost 0.47 per bar.
     """
 
     w_beyond: float = 1.0
@@ -72,10 +88,11 @@ class MatchOptions:
     max_cost_per_bar: float = 0.45
     min_matched: int = 2
     max_candidates: int = 300
+    noise_px: float = 10.0
 
     def __post_init__(self) -> None:
         for name in ("w_beyond", "w_unequal", "w_size", "w_direction", "w_ratio",
-                     "missing_penalty", "max_cost_per_bar"):
+                     "missing_penalty", "max_cost_per_bar", "noise_px"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
                 raise ValueError(f"MatchOptions.{name} must be a finite number >= 0, got {v!r}")
@@ -95,6 +112,8 @@ class Match:
         assignment: (B,) candidate index (into the Quads given) per marker bar, -1 if missing.
         cost: total route cost (``inf`` if no route).
         n_candidates: M.
+        cost_per_bar: the noise-normalised cost per matched bar that the threshold tests
+            (``inf`` if no route).
     """
 
     accepted: bool
@@ -102,6 +121,7 @@ class Match:
     assignment: np.ndarray
     cost: float
     n_candidates: int
+    cost_per_bar: float = float("inf")
 
 
 def pattern_ratios(x_centre_m: np.ndarray, width_m: np.ndarray) -> np.ndarray:
@@ -146,6 +166,14 @@ def direction_cos(corners_px: np.ndarray) -> np.ndarray:
     with np.errstate(divide="ignore", invalid="ignore"):
         cos = np.where(den > 1e-12, dot / den, 1.0)
     return np.clip(np.nan_to_num(cos, nan=1.0), 0.0, 1.0)
+
+
+def _damping(length_px, noise_px: float):
+    """``L^2 / (L^2 + noise_px^2)``: the weight of a relative-error term of reference length
+    ``L`` px in the noise-normalised cost (1 for ``L`` far above ``noise_px``, ``(L /
+    noise_px)^2`` far below it)."""
+    L2 = np.asarray(length_px, float) ** 2
+    return L2 / np.maximum(L2 + float(noise_px) ** 2, 1e-18)
 
 
 def _geometry(q: Quads):
@@ -216,13 +244,26 @@ def match_marker(quads: Quads, x_centre_m, width_m, options: MatchOptions = Matc
                      np.inf, M)
     b, j, k = np.unravel_index(flat, total.shape)
     assignment = none.copy()
+    route: list[tuple[int, int]] = []  # (pattern position, candidate in the x order)
     while b >= 0 and j >= 0 and k >= 1:
         assignment[b] = idx[j]
+        route.append((int(b), int(j)))
         a, i = back[b, j, k]
         b, j, k = a, i, k - 1
-    n_matched = int(np.sum(assignment >= 0))
-    per_bar = (cost - o.missing_penalty * (B - n_matched)) / n_matched
+    route.reverse()
+    n_matched = len(route)
+    # the threshold's cost: the route's terms, each weighed by its quantisation damping
+    nq = o.noise_px
+    per_bar = sum(unary[j] * _damping(min(w_img[j], h_img[j]), nq) for _, j in route)
+    for (a, i), (b, j) in zip(route[:-1], route[1:]):
+        D = ratios[a, b] * wm[i, j]
+        e = delta[i, j] - D * u[i]
+        per_bar += (o.w_size * ((w_img[i] - w_img[j]) ** 2 / max(wm[i, j] ** 2 + nq**2, 1e-18)
+                                + (h_img[i] - h_img[j]) ** 2 / max(hm[i, j] ** 2 + nq**2, 1e-18))
+                    + o.w_direction * (1.0 / cosd[i, j] ** 2 - 1.0) * _damping(hm[i, j], nq)
+                    + o.w_ratio * float(e @ e) / max(D, 1e-9) ** 2 * _damping(wm[i, j], nq))
+    per_bar = float(per_bar) / n_matched
     if per_bar > o.max_cost_per_bar:
         return Match(False, f"marker match cost {per_bar:.3g} per matched bar above "
-                            f"{o.max_cost_per_bar:.3g}", assignment, cost, M)
-    return Match(True, "", assignment, cost, M)
+                            f"{o.max_cost_per_bar:.3g}", assignment, cost, M, per_bar)
+    return Match(True, "", assignment, cost, M, per_bar)
