@@ -528,8 +528,6 @@ def test_the_baro_consistency_hook_rejects_a_drift_with_the_whitened_innovations
         BARO_CONSISTENCY_TAIL, BARO_CONSISTENCY_WINDOW, BARO_READMIT_TAIL,
     )
     from fusion.factors.ils import MEAN_SHIFT_LIMIT, MEAN_SHIFT_WINDOWS
-    from fusion.filter import NavigationFilter
-    from fusion.options import FusionOptions
     from fusion.outputs import AidStatus, FilterEvent
 
     assert (BARO_CONSISTENCY_WINDOW, BARO_CONSISTENCY_TAIL, BARO_READMIT_TAIL) == (20, 1e-3, 0.05)
@@ -537,12 +535,7 @@ def test_the_baro_consistency_hook_rejects_a_drift_with_the_whitened_innovations
     t0_ns = min(r.t_ns for r in res.records)
 
     def run(records):
-        f = NavigationFilter(FusionOptions(), res.scenario.runway, dict(res.metadata),
-                             {c.camera.name: c.camera for c in res.scenario.cameras})
-        out = []
-        for r in records:
-            out.extend(f.push(r))
-        out.extend(f.finish())
+        f, out = _filter_run(res, records)
         baro = [o for o in out if isinstance(o, AidStatus) and o.sensor == "baro"]
         events = [o for o in out if isinstance(o, FilterEvent) and o.kind == "baro_consistency"]
         return f, baro, events
@@ -588,6 +581,21 @@ def test_the_baro_consistency_hook_rejects_a_drift_with_the_whitened_innovations
     assert not f._baro_mon.inconsistent and not f.initialised
 
 
+def _filter_run(res, records):
+    """(the graph filter with default options, its outputs) after ``records`` of the simulation
+    ``res`` and ``finish``."""
+    from fusion.filter import NavigationFilter
+    from fusion.options import FusionOptions
+
+    f = NavigationFilter(FusionOptions(), res.scenario.runway, dict(res.metadata),
+                         {c.camera.name: c.camera for c in res.scenario.cameras})
+    out = []
+    for r in records:
+        out.extend(f.push(r))
+    out.extend(f.finish())
+    return f, out
+
+
 def test_the_baro_test_is_held_while_gnss_is_gated_without_vision():
     """fusion.filter's barometer hook: within BARO_TEST_HOLD_S of a GNSS attempt beyond its gate
     the estimate is the suspect and the baro is not tested, unless vision is fused in as long.
@@ -596,8 +604,6 @@ def test_the_baro_test_is_held_while_gnss_is_gated_without_vision():
     from datasets.records import CameraExposure
     from faults import apply_faults, context_for_simulation
     from faults.scenario import faults_from_tables
-    from fusion.filter import NavigationFilter
-    from fusion.options import FusionOptions
     from fusion.outputs import FilterEvent
 
     res = simulate(dataclasses.replace(SCENARIO, start_distance_m=400.0))
@@ -609,12 +615,7 @@ def test_the_baro_test_is_held_while_gnss_is_gated_without_vision():
         records = apply_faults(res.records, faults_from_tables("test", tables), ctx)
         if not vision:
             records = [r for r in records if not isinstance(r, (VisionFix, CameraExposure))]
-        f = NavigationFilter(FusionOptions(), res.scenario.runway, dict(res.metadata),
-                             {c.camera.name: c.camera for c in res.scenario.cameras})
-        out = []
-        for r in records:
-            out.extend(f.push(r))
-        out.extend(f.finish())
+        f, out = _filter_run(res, records)
         n_events = sum(isinstance(o, FilterEvent) and o.kind == "baro_consistency" for o in out)
         return f.counts, n_events
 
@@ -711,7 +712,7 @@ def test_the_correlated_error_quantile_of_the_nis_sum():
 
 def test_the_correlated_error_monitor_refuses_bad_settings_and_missing_inputs():
     from fusion.factors.ils import IlsBeamMonitor
-    from fusion.options import FusionOptions, load_fusion_options
+    from fusion.options import FusionOptions
 
     for kw in ({"correlated_sigma": -0.1, "correlation_s": 1.0},
                {"correlated_sigma": 0.5, "correlation_s": 0.0},
