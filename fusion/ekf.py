@@ -40,7 +40,11 @@ without it large attitude corrections, as after a GNSS start with an unknown cra
 the filter overconfident). Each attempt is gated:
 ``NIS = y^T S^-1 y`` against the chi-square quantile of the same tail probability as
 ``gate_sigma`` (default 5 sigma) in one dimension; the attempt yields a
-:class:`fusion.outputs.AidStatus` (test ratio = NIS / quantile).
+:class:`fusion.outputs.AidStatus` (test ratio = NIS / quantile). At its first evaluation (a
+replay keeps the decision) an attempt also goes to the graph filter's tests beyond the gate:
+the ILS beam checks (``fusion.factors.ils.IlsBeamMonitor``) and the barometer's and GNSS
+receiver's consistency tests with their rules (``fusion.aid_consistency``; the GNSS test's
+reference window is ``fusion.lag_s``), rejected ``stuck_value`` / ``inconsistent``.
 
 **Delay** (the autopilots' state-history replay). The filter keeps, over ``history_s``, the raw
 IMU samples, a checkpoint ``(t, x, P)`` at every IMU sample time and the log of measurements
@@ -92,6 +96,7 @@ from datasets.records import (
     Record, Truth, VisionFix,
 )
 from datasets.runway import DDM_SATURATION, Runway
+from fusion.aid_consistency import CONSISTENCY_SENSORS, AidConsistency
 from fusion.factors.baro import baro_altitude_above_origin_m, baro_model
 from fusion.factors.gnss import gnss_position_model, gnss_velocity_model
 from fusion.factors.ils import IlsBeamMonitor, glideslope_model, localizer_model
@@ -331,6 +336,9 @@ class EkfFilter:
         self._nominal_imu_noise = self.imu_noise
         self._ils_mon = IlsBeamMonitor(fo.ils_stuck_samples, fo.ils_stuck_min_s, fo.ils_consistency_window,
                                        fo.ils_consistency_tail, fo.ils_readmit_tail)
+        # the baro and GNSS consistency tests with the graph filter's rules
+        # (fusion.aid_consistency); the GNSS test's reference window is fusion.lag_s, the graph's
+        self._consistency = AidConsistency(fo, fo.lag_s)
 
     # --- public --------------------------------------------------------------------------------
     @property
@@ -509,6 +517,7 @@ class EkfFilter:
         self._recent_gnss = []
         self._aid_mon.reset()
         self._ils_mon.reset()
+        self._consistency.reset()
 
     # --- measurements --------------------------------------------------------------------------
     def _push_measurement(self, record: Record) -> None:
@@ -657,11 +666,23 @@ class EkfFilter:
         ratio = nis / gate_threshold(settings.gate_sigma, len(y))
         if first:
             reason = None if ratio <= 1.0 else Reason.GATE
+            detail = ""
             if m.sensor in (Sensor.LOCALIZER, Sensor.GLIDESLOPE):
                 z = float(y[0]) / math.sqrt(float(S[0, 0])) if S[0, 0] > 0 else None
                 reason = self._ils_checks(m, nis, reason, z)
+            elif m.sensor in CONSISTENCY_SENSORS:  # baro and GNSS, as NavigationFilter
+                rejected, events = self._consistency.attempt(m.sensor, m.t_ns, y, S, nis, ratio)
+                self._out.extend(FilterEvent(m.t_ns, kind, words) for kind, words in events)
+                if rejected:
+                    reason = Reason.INCONSISTENT
+                    detail = self._consistency.detail(m.sensor, nis)
+            if reason is Reason.GATE:
+                self._consistency.gated(m.sensor, m.t_ns)  # a GNSS one holds the baro test
             m.decision = reason is None
-            self._status(m.sensor, m.record, y, S, ratio, m.decision, reason, arrival=m.arrival_t_ns)
+            if m.decision:
+                self._consistency.fused(m.sensor, m.t_ns)  # vision and ILS: the references
+            self._status(m.sensor, m.record, y, S, ratio, m.decision, reason, detail,
+                         arrival=m.arrival_t_ns)
             if not m.decision:
                 return
         try:

@@ -76,13 +76,10 @@ from datasets.records import (
     BaroSample, CameraExposure, GnssFix, GnssFixType, IlsDeviation, ImuSample, Record, VisionFix,
 )
 from datasets.sensors.imu import IMU_GRADES
-from fusion.factors.baro import (
-    BARO_CONSISTENCY_TAIL, BARO_CONSISTENCY_WINDOW, BARO_READMIT_TAIL, BARO_TEST_HOLD_S,
-    baro_altitude_above_origin_m, baro_factor, baro_model,
-)
+from fusion.aid_consistency import CONSISTENCY_SENSORS, AidConsistency
+from fusion.factors.baro import baro_altitude_above_origin_m, baro_factor, baro_model
 from fusion.factors.gnss import (
-    GnssReceiverMonitor, gnss_position_factor, gnss_position_model, gnss_velocity_factor,
-    gnss_velocity_model,
+    gnss_position_factor, gnss_position_model, gnss_velocity_factor, gnss_velocity_model,
 )
 from fusion.factors.ils import (
     IlsBeamMonitor, glideslope_factor, glideslope_model, localizer_factor, localizer_model,
@@ -121,9 +118,6 @@ _IMU_REASON = {ImuRejection.TIME_BACKWARDS: Reason.TIME_BACKWARDS,
 #: records that are not measurements (images need the vision front-end first)
 _IGNORED = frozenset({"Truth", "FrameTruth", "CameraFrame"})
 _ILS_BEAMS = frozenset({Sensor.LOCALIZER, Sensor.GLIDESLOPE})
-#: aids independent of the GNSS receiver and the IMU that the GNSS consistency test needs fused
-#: within ``lag_s`` (``NavigationFilter._gnss_inconsistent``)
-_GNSS_REFERENCES = frozenset({Sensor.VISION, Sensor.LOCALIZER, Sensor.GLIDESLOPE})
 #: accuracies assumed when a GNSS receiver does not report them (NaN): horizontal, vertical
 #: position (m) and velocity (m/s), 1 sigma
 GNSS_DEFAULT_ACCURACY = (3.0, 5.0, 0.3)
@@ -309,18 +303,10 @@ class NavigationFilter:
         self._ils_mon = IlsBeamMonitor(options.ils_stuck_samples, options.ils_stuck_min_s,
                                        options.ils_consistency_window, options.ils_consistency_tail,
                                        options.ils_readmit_tail)
-        # the barometer's windowed consistency and signed mean-shift test (no stuck check)
-        self._baro_mon = IlsBeamMonitor(0, 0.0, BARO_CONSISTENCY_WINDOW, BARO_CONSISTENCY_TAIL,
-                                        BARO_READMIT_TAIL, shift_cause="a drift",
-                                        correlated_sigma=options.baro_correlated_sigma_m,
-                                        correlation_s=options.baro_correlation_time_s)
-        self._gnss_gated_ns: int | None = None  # the newest GNSS attempt beyond its gate
-        self._vision_fused_ns: int | None = None  # the newest vision fix fused
-        # the GNSS receiver's consistency test (fusion.factors.gnss.GnssReceiverMonitor) and
-        # the last capture time an aid independent of it was fused (_GNSS_REFERENCES)
-        self._gnss_mon = GnssReceiverMonitor(options.gnss_mean_shift_limit,
-                                             options.gnss_consistency_window)
-        self._gnss_reference_ns: int | None = None
+        # the barometer's windowed consistency and signed mean-shift test and the GNSS
+        # receiver's consistency test, with their rules (fusion.aid_consistency; the EKF's too);
+        # the GNSS test needs vision or ILS fused within lag_s
+        self._consistency = AidConsistency(options, options.lag_s)
         self._reset_state()
 
     # ------------------------------------------------------------------------------------------
@@ -911,70 +897,27 @@ class NavigationFilter:
             if rejected:
                 out.append(self._status(m, Reason.INCONSISTENT, nu, S, ratio, detail=f"NIS {nis:.3g}"))
                 return
-        elif m.sensor is Sensor.BARO:  # the same test keyed "baro" (fusion.factors.baro)
-            hold_ns = BARO_TEST_HOLD_S * 1e9
-            vision_ns = self._vision_fused_ns
-            held = (self._gnss_gated_ns is not None and m.t_ns - self._gnss_gated_ns < hold_ns
-                    and (vision_ns is None or m.t_ns - vision_ns >= hold_ns))
-            rejected = "baro" in self._baro_mon.inconsistent
-            # held: the estimate is the suspect; beyond the gate while admitted: a gross error,
-            # the gate's and the integrity monitor's (its exclusion), not this test's
-            if not held and (rejected or (math.isfinite(ratio) and ratio <= 1.0)):
-                z = float(nu[0]) / math.sqrt(float(S[0, 0])) if S[0, 0] > 0 else None
-                rejected, change = self._baro_mon.consistency(
-                    "baro", nis, z, t_ns=m.t_ns, variance=float(S[0, 0]))
-                if change:
-                    self._note("baro_consistency", change, m.t_ns)
+        elif m.sensor in CONSISTENCY_SENSORS:  # baro and GNSS (fusion.aid_consistency)
+            rejected, events = self._consistency.attempt(m.sensor, m.t_ns, nu, S, nis, ratio)
+            for kind, words in events:
+                self._note(kind, words, m.t_ns)
             if rejected:
                 out.append(self._status(m, Reason.INCONSISTENT, nu, S, ratio,
-                                        detail=f"NIS {nis:.3g}"))
+                                        detail=self._consistency.detail(m.sensor, nis)))
                 return
-        elif m.sensor in (Sensor.GNSS, Sensor.GNSS_VELOCITY) and self._gnss_inconsistent(m, nu, S):
-            out.append(self._status(m, Reason.INCONSISTENT, nu, S, ratio, detail=(
-                f"NIS {nis:.3g}; the GNSS consistency test rejects the receiver")))
-            return
         if not math.isfinite(ratio) or ratio > 1.0:
-            if m.sensor in (Sensor.GNSS, Sensor.GNSS_VELOCITY):  # holds the baro test
-                self._gnss_gated_ns = max(m.t_ns, self._gnss_gated_ns or m.t_ns)
+            self._consistency.gated(m.sensor, m.t_ns)  # a GNSS one holds the baro test
             out.append(self._status(m, Reason.GATE, nu, S, ratio, detail=f"NIS {nis:.3g}"))
             return
         g.add_factor(model.factor, m, self.timeline)  # the timeline: a first fix begins W's chain
-        if m.sensor is Sensor.VISION:  # vision fusing well: the baro test is not held
-            self._vision_fused_ns = max(m.t_ns, self._vision_fused_ns or m.t_ns)
-        if m.sensor in _GNSS_REFERENCES:
-            self._gnss_reference_ns = max(m.t_ns, self._gnss_reference_ns or m.t_ns)
+        self._consistency.fused(m.sensor, m.t_ns)  # vision and ILS: the references
         out.append(self._status(m, None, nu, S, ratio))
-
-    def _gnss_inconsistent(self, m: _Meas, nu: np.ndarray, S: np.ndarray) -> bool:
-        """The GNSS receiver's consistency test (``fusion.factors.gnss.GnssReceiverMonitor``,
-        ``FusionOptions.gnss_mean_shift_limit``): each velocity attempt, fused or not, goes to
-        the monitor; while it declares the receiver inconsistent, its position and velocity
-        are rejected. The test is against the estimate, so it needs an aid independent of the
-        receiver and the IMU (vision or ILS) fused within ``lag_s``: without one, an
-        inconsistency is as much the IMU's (a saturated or failing IMU: log171's last 14 s) as
-        the receiver's, so nothing is tested and a rejected receiver is readmitted."""
-        mon = self._gnss_mon
-        if not mon.enabled:
-            return False
-        ref = self._gnss_reference_ns
-        if ref is None or m.t_ns - ref > self.options.lag_ns:
-            if mon.inconsistent:
-                mon.reset()
-                self._note("gnss_consistency", "GNSS receiver readmitted: no vision or ILS fused "
-                           f"within {self.options.lag_s:g} s to test it against", m.t_ns)
-            return False
-        if m.sensor is Sensor.GNSS:
-            return bool(mon.inconsistent)
-        rejected, words = mon.velocity(nu, S)
-        for w in words:
-            self._note("gnss_consistency", w, m.t_ns)
-        return rejected
 
     @property
     def gnss_rejected_axes(self) -> frozenset[str]:
         """The velocity axes for which the GNSS consistency test rejects the receiver now
-        (:meth:`_gnss_inconsistent`; empty: not rejected)."""
-        return self._gnss_mon.inconsistent
+        (``fusion.aid_consistency.AidConsistency``; empty: not rejected)."""
+        return self._consistency.gnss_rejected_axes
 
     def _anchor(self, t_ns: int) -> Node | None:
         """The grid node at or before ``t_ns`` (the first node before the first grid node)."""
@@ -1399,10 +1342,7 @@ class NavigationFilter:
         self._reset_state()
         self._aid_mon.reset()
         self._ils_mon.reset()  # its innovations were against the state being dropped
-        self._baro_mon.reset()
-        self._gnss_gated_ns = self._vision_fused_ns = None
-        self._gnss_mon.reset()
-        self._gnss_reference_ns = None
+        self._consistency.reset()
         if keep_imu:
             self.timeline.imu = imu
 

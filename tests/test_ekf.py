@@ -367,6 +367,85 @@ def test_ekf_ils_beam_checks_keep_the_covariance_honest_under_beam_bends():
     assert len(nees) > 50 and np.mean(nees) < 8.0
 
 
+
+def _ekf_fault_run(name: str | None, drop: tuple[type, ...] = ()):
+    """(the EKF, its outputs, the fault's onset, the nominal run) on ``fuzz.corpus``'s 400 m
+    approach under the built-in fault scenario ``name`` (None: no fault), ``drop``'s record
+    types removed, as ``fuzz.corpus.fault_runs`` runs the graph filter."""
+    from faults import apply_faults, context_for_simulation
+    from fuzz import corpus
+    from fuzz.targets import approach
+
+    nom = corpus.nominal()
+    stream = list(nom.records)
+    if name is not None:
+        faults = dict(corpus.fault_scenarios())[name]
+        stream = apply_faults(stream, faults, context_for_simulation(nom.result))
+    stream = [r for r in stream if not isinstance(r, drop)]
+    _, sc, meta = approach()
+    f = EkfFilter(FusionOptions(), sc.runway, meta, {c.camera.name: c.camera for c in sc.cameras})
+    outs = [o for r in stream for o in f.push(r)] + f.finish()
+    t0 = min(r.t_ns for r in nom.records if isinstance(r, ImuSample))
+    return f, outs, t0 + int(corpus.FAULT_ONSET_S * 1e9), nom
+
+
+_CONSISTENCY = {"baro-drift": ("baro_consistency", ("baro",)),
+                "gnss-spoofing": ("gnss_consistency", ("gnss", "gnss_velocity"))}
+
+
+@pytest.mark.parametrize("name", sorted(_CONSISTENCY))
+def test_ekf_rejects_the_baro_drift_and_the_gnss_spoofer_as_the_graph_filter_does(name):
+    # the graph filter's baro and GNSS consistency tests with its rules
+    # (fusion.aid_consistency); was (2026-12-15, no test in the EKF): baro-drift NEES mean
+    # 11.8, 0.68 inside the 95 % band (no fault: 6.5, 0.91); gnss-spoofing 31.7, 0.50, max
+    # error after the onset 0.77 m. Now: 6.4 / 0.91 (caught 1.04 s after the onset) and
+    # 11.4 / 0.59 / 0.40 m (rejected 1.80 s after the onset, as the graph; what stays above
+    # the no-fault NEES is the pull-off fused before, which a filter does not undo)
+    from fusion import evaluation
+
+    kind, sensors = _CONSISTENCY[name]
+    f, outs, onset, nom = _ekf_fault_run(name)
+    events = [o for o in outs if isinstance(o, FilterEvent) and o.kind == kind]
+    assert events and "inconsistent" in events[0].message, events
+    t_reject = events[0].t_ns
+    assert onset + 0.5 * NS < t_reject < onset + 3 * NS, (t_reject - onset) / NS
+    after = [o for o in outs if isinstance(o, AidStatus) and o.sensor in sensors
+             and o.t_ns > t_reject and o.innovation.size]
+    assert len(after) > 40 and all(o.reason == "inconsistent" for o in after), after[:3]
+    assert not any("readmitted" in e.message or "consistent again" in e.message for e in events)
+    nees = evaluation.nees_summary(evaluation.pose_nees(
+        [o for o in outs if isinstance(o, SmoothedState)], nom.truth))
+    errs = [float(np.linalg.norm(e.p_BinN_m - nom.truth[e.t_ns].p_BinN_m)) for e in outs
+            if isinstance(e, StateEstimate) and e.t_ns in nom.truth and e.t_ns >= onset]
+    if name == "baro-drift":
+        assert nees["mean"] < 8.0 and nees["inside_95_fraction"] >= 0.85, nees
+        # a re-initialisation forgets the verdict (its innovations were against the old state)
+        assert f._consistency.baro.inconsistent == {"baro"}
+        f._restart()
+        assert not f._consistency.baro.inconsistent
+    else:
+        assert nees["mean"] < 15.0 and max(errs) < 0.55, (nees, max(errs))
+        assert f._consistency.gnss_rejected_axes
+        # against the IMU alone an inconsistency is as much the IMU's as the receiver's: without
+        # vision and ILS the test rejects nothing
+        from datasets.records import CameraExposure, IlsDeviation
+
+        g, outs, _, _ = _ekf_fault_run(name, drop=(VisionFix, CameraExposure, IlsDeviation))
+        assert g.counts["gnss"]["fused"] > 0
+        assert not any(isinstance(o, AidStatus) and o.reason == "inconsistent" for o in outs)
+
+
+def test_ekf_nominal_run_has_no_baro_or_gnss_consistency_rejection():
+    f, outs, _, _ = _ekf_fault_run(None)
+    assert not [o for o in outs if isinstance(o, FilterEvent)
+                and o.kind in ("baro_consistency", "gnss_consistency")]
+    for sensor in ("baro", "gnss", "gnss_velocity"):
+        assert f.counts[sensor]["fused"] > 40 and "inconsistent" not in f.counts[sensor]["rejected"]
+    # the tests ran: the GNSS one had vision to test against, the baro one every attempt
+    assert f._consistency.gnss.enabled and f._consistency._gnss_reference_ns is not None
+    assert len(f._consistency.baro._nis["baro"]) == f._consistency.baro.window
+
+
 # --- the compiled kernels against their numpy formulation ------------------------------------
 def _skew(v):
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])

@@ -542,7 +542,7 @@ def test_the_baro_consistency_hook_rejects_a_drift_with_the_whitened_innovations
 
     f, baro, events = run(res.records)
     assert not events and "inconsistent" not in f.counts["baro"]["rejected"]
-    assert f.counts["baro"]["fused"] > 300 and "baro" not in f._baro_mon.inconsistent
+    assert f.counts["baro"]["fused"] > 300 and "baro" not in f._consistency.baro.inconsistent
 
     drift = faults_from_tables("test", [{"type": "baro.drift", "rate_mps": 0.5, "start_s": 4.0}])
     f, baro, events = run(apply_faults(res.records, drift, context_for_simulation(res)))
@@ -576,9 +576,9 @@ def test_the_baro_consistency_hook_rejects_a_drift_with_the_whitened_innovations
     assert found and int(found[1]) == m
     assert float(found[2]) == pytest.approx(z[k + 1 - m:].sum(), abs=0.051) and float(found[2]) > 0
     # a re-initialisation forgets the verdict (its innovations were against the dropped state)
-    assert f._baro_mon.inconsistent == {"baro"}
+    assert f._consistency.baro.inconsistent == {"baro"}
     f._reinitialise(keep_imu=True)
-    assert not f._baro_mon.inconsistent and not f.initialised
+    assert not f._consistency.baro.inconsistent and not f.initialised
 
 
 def _filter_run(res, records):
