@@ -630,22 +630,40 @@ class FaultRun:
     samples: int
 
 
+def fault_stream(name: str | None, drop: tuple[type, ...] = ()) -> tuple[list, int]:
+    """(the records of :func:`nominal` under the built-in fault scenario ``name`` of
+    :func:`fault_scenarios`, None: no fault, without the record types ``drop``; the fault's
+    onset, ns: :data:`FAULT_ONSET_S` after the first IMU sample)."""
+    return _faulted(dict(fault_scenarios())[name] if name is not None else [], drop)
+
+
+def _faulted(faults: list, drop: tuple[type, ...] = ()) -> tuple[list, int]:
+    """:func:`fault_stream` of the faults themselves."""
+    from faults import apply_faults, context_for_simulation
+
+    nom = nominal()
+    stream = list(nom.records)
+    if faults:
+        stream = apply_faults(stream, faults, context_for_simulation(nom.result))
+    if drop:
+        stream = [r for r in stream if not isinstance(r, drop)]
+    t0 = min(r.t_ns for r in nom.records if isinstance(r, ImuSample))
+    return stream, t0 + int(FAULT_ONSET_S * 1e9)
+
+
 def fault_runs(names: list[str] | None = None) -> Iterator[FaultRun]:
     """Run the filter under each fault model (and the nominal run); raise Finding on NaN or a
     crash (:func:`fuzz.targets.run_filter`)."""
-    from faults import apply_faults, context_for_simulation
     from fusion import evaluation
     from fusion.outputs import SmoothedState
 
     nom = nominal()
-    ctx = context_for_simulation(nom.result)
     imu_t = [r.t_ns for r in nom.records if isinstance(r, ImuSample)]
     for name, faults in [("(no fault)", [])] + fault_scenarios():
         if names is not None and name not in names:
             continue
-        stream = apply_faults(nom.records, faults, ctx) if faults else list(nom.records)
+        stream, onset = _faulted(faults)
         out = run_filter(stream, f"NavigationFilter under {name}")
-        onset = imu_t[0] + int(FAULT_ONSET_S * 1e9)
         errs = [float(np.linalg.norm(e.p_BinN_m - nom.truth[e.t_ns].p_BinN_m))
                 for e in out.estimates if e.t_ns in nom.truth and e.t_ns >= onset]
         smoothed = [o for o in out.outputs if isinstance(o, SmoothedState)]

@@ -372,21 +372,15 @@ def _ekf_fault_run(name: str | None, drop: tuple[type, ...] = ()):
     """(the EKF, its outputs, the fault's onset, the nominal run) on ``fuzz.corpus``'s 400 m
     approach under the built-in fault scenario ``name`` (None: no fault), ``drop``'s record
     types removed, as ``fuzz.corpus.fault_runs`` runs the graph filter."""
-    from faults import apply_faults, context_for_simulation
     from fuzz import corpus
     from fuzz.targets import approach
 
     nom = corpus.nominal()
-    stream = list(nom.records)
-    if name is not None:
-        faults = dict(corpus.fault_scenarios())[name]
-        stream = apply_faults(stream, faults, context_for_simulation(nom.result))
-    stream = [r for r in stream if not isinstance(r, drop)]
+    stream, onset = corpus.fault_stream(name, drop)
     _, sc, meta = approach()
     f = EkfFilter(FusionOptions(), sc.runway, meta, {c.camera.name: c.camera for c in sc.cameras})
     outs = [o for r in stream for o in f.push(r)] + f.finish()
-    t0 = min(r.t_ns for r in nom.records if isinstance(r, ImuSample))
-    return f, outs, t0 + int(corpus.FAULT_ONSET_S * 1e9), nom
+    return f, outs, onset, nom
 
 
 _CONSISTENCY = {"baro-drift": ("baro_consistency", ("baro",)),

@@ -68,24 +68,12 @@ def test_gnss_spoofing_is_rejected_and_leaves_the_covariance_honest():
     assert run.max_error_m < 0.6, run
 
 
-def _spoofed(drop: tuple[type, ...] = ()) -> tuple[list, int]:
-    from datasets.records import ImuSample
-    from faults import apply_faults, context_for_simulation
-
-    nom = corpus.nominal()
-    faults = dict(corpus.fault_scenarios())["gnss-spoofing"]
-    stream = [r for r in apply_faults(nom.records, faults, context_for_simulation(nom.result))
-              if not isinstance(r, drop)]
-    t0 = min(r.t_ns for r in nom.records if isinstance(r, ImuSample))
-    return stream, t0 + int(corpus.FAULT_ONSET_S * 1e9)
-
-
 def test_gnss_spoofing_rejects_the_receiver_only_against_vision_or_ils():
     from datasets.records import CameraExposure, IlsDeviation, VisionFix
     from fusion.outputs import AidStatus, FilterEvent
     from fuzz.targets import run_filter
 
-    stream, onset = _spoofed()
+    stream, onset = corpus.fault_stream("gnss-spoofing")
     out = run_filter(stream, "spoofed")
     events = [o for o in out.outputs if isinstance(o, FilterEvent) and o.kind == "gnss_consistency"]
     assert events and "GNSS receiver inconsistent" in events[-1].message, events
@@ -97,7 +85,7 @@ def test_gnss_spoofing_rejects_the_receiver_only_against_vision_or_ils():
     assert not any("readmitted" in e.message for e in events)
     # against the IMU alone an inconsistency is as much the IMU's as the receiver's (log171's
     # saturated last seconds): without vision and ILS the test rejects nothing
-    stream, _ = _spoofed(drop=(VisionFix, CameraExposure, IlsDeviation))
+    stream, _ = corpus.fault_stream("gnss-spoofing", drop=(VisionFix, CameraExposure, IlsDeviation))
     out = run_filter(stream, "spoofed, GNSS + IMU + baro only")
     assert out.fused("gnss") > 0
     assert not any(isinstance(o, AidStatus) and o.reason == "inconsistent" for o in out.outputs)
